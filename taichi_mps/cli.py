@@ -48,7 +48,7 @@ def main(argv: list[str] | None = None) -> int:
             print(dump_case(case), end="")
         print(f"{args.case}: ok ({_summary(case)})")
         return 0
-    from .output import CheckpointError
+    from .io.output import CheckpointError
     from .runner import Runner
     try:
         runner = Runner(case, out_dir=args.output, restart=args.restart, command_line=["taichi-mps"] + argv)

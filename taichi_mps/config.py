@@ -413,7 +413,7 @@ def _check_case(case: CaseConfig, errors: list[str]):
             for a, b, depth in cylinder_overlaps(disks)[:5]:
                 errors.append(f"solids.cylinders[{owner[a]}]: cylinder {a} overlaps cylinder {b} "
                               f"(from solids.cylinders[{owner[b]}]) by {depth:.3g} m")
-            thick = 4.0 * l0   # the gate plate: x to x + 4 l0 (taichi_mps.gates.GATE_THICKNESS_L0)
+            thick = 4.0 * l0   # the gate plate: x to x + 4 l0 (taichi_mps.solids.gates.GATE_THICKNESS_L0)
             for gi, g in enumerate(case.gates):
                 for k, (x, y, r) in enumerate(disks):
                     if g.x - r + 1e-9 < x < g.x + thick + r - 1e-9 and y - r < g.height - 1e-9:

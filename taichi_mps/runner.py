@@ -25,9 +25,9 @@ import numpy as np
 
 from .config import CaseConfig, ConfigError, dump_case
 from .geometry import FLUID
-from .output import (CheckpointError, CsvLog, VtuSeries, atomic_write_text, load_checkpoint,
+from .io.output import (CheckpointError, CsvLog, VtuSeries, atomic_write_text, load_checkpoint,
                      prepare_output_dir, save_checkpoint, write_run_info, write_vtu)
-from .progress import Progress
+from .io.progress import Progress
 
 log = logging.getLogger("taichi_mps")
 
@@ -83,7 +83,7 @@ class Runner:
 
     # ------------------------------------------------------------------------------------------
     def run(self) -> int:
-        from .particles import NeighbourOverflow
+        from .fluid.particles import NeighbourOverflow
         from .simulation import SimulationDiverged
 
         case = self.case
@@ -199,7 +199,7 @@ class Runner:
         return extra
 
     def _make_renderer(self):
-        from .render import FrameRenderer
+        from .io.render import FrameRenderer
 
         case = self.case
         d = case.domain

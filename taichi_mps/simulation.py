@@ -70,19 +70,19 @@ class Simulation:
                            "projection": 0.0, "dem": 0.0}
         self.timing = False
         if case.gates:
-            from .gates import GateMotion
+            from .solids.gates import GateMotion
             self.gates = [GateMotion(g, l0) for g in case.gates]
         if case.fluid is not None:
             self._build_fluid()
         if case.solids is not None:
-            from .dem import DEM
+            from .solids.dem import DEM
             self.dem = DEM(case)
 
     # ------------------------------------------------------------------------------------------
     def _build_fluid(self):
-        from .mps import MPSFluid
-        from .particles import ParticleSystem
-        from .ppe import make_pressure_solver
+        from .fluid.mps import MPSFluid
+        from .fluid.particles import ParticleSystem
+        from .fluid.ppe import make_pressure_solver
 
         case = self.case
         d = case.domain

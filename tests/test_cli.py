@@ -22,7 +22,7 @@ import pytest
 import yaml
 
 from taichi_mps.config import case_from_dict, load_case
-from taichi_mps.output import load_checkpoint, save_checkpoint
+from taichi_mps.io.output import load_checkpoint, save_checkpoint
 
 CASES_DIR = Path(__file__).resolve().parent.parent / "cases"
 ENV = dict(os.environ, TI_SKIP_VERSION_CHECK="ON")

@@ -38,7 +38,7 @@ def make_case(cylinders, *, e=0.5, e_wall=0.5, mu=0.3, mu_wall=0.3, k_n=1.0e6, g
 
 
 def make_dem(case, **kw):
-    from taichi_mps.dem import DEM
+    from taichi_mps.solids.dem import DEM
     return DEM(case, **kw)
 
 
@@ -82,7 +82,7 @@ def test_gate_motion_python_and_kernel_agree():
     bottom y_b(t) = speed (t - start)+ and velocity; a removed gate (speed null) is gone for t >= start."""
     import taichi as ti
     from taichi_mps.config import GateConfig, GateOpenConfig
-    from taichi_mps.gates import GateMotion, gate_kinematics
+    from taichi_mps.solids.gates import GateMotion, gate_kinematics
 
     lift = GateMotion(GateConfig(x=0.1, height=0.2, open=GateOpenConfig(start=0.05, speed=2.0)), 0.004)
     gone = GateMotion(GateConfig(x=0.1, height=0.2, open=GateOpenConfig(start=0.05, speed=None)), 0.004)
@@ -145,7 +145,7 @@ def test_head_on_pair_restitution_and_duration(e):
     contact lasts t_coll = pi / sqrt(k_n/m_eff - (eta_n/(2 m_eff))^2) (section 5). Tolerances 2 % and 5 %;
     measured at the default 40 sub-steps per t_coll: e -0.49 %, -0.25 %, -0.03 % and t_coll +0.12 %,
     +0.00 %, -0.03 % for e = 0.2, 0.5, 0.9 (duration from the interpolated zero crossings of the gap)."""
-    from taichi_mps.dem import collision_time
+    from taichi_mps.solids.dem import collision_time
 
     gap0 = 5e-4
     dem = make_dem(make_case([{"center": [0.2, 0.25], "diameter": D},
@@ -168,7 +168,7 @@ def test_floor_impact_restitution_and_duration(e):
     """A disk hits the floor at 1 m/s, zero gravity: wall contact, m_eff = m; v_out = e v_in and the contact
     lasts t_coll(m_eff = m) (section 5). Tolerances 2 % and 5 %; measured: e -0.29 %, -0.09 %, +0.01 % and
     t_coll +0.06 %, -0.00 %, -0.01 % for e = 0.2, 0.5, 0.9."""
-    from taichi_mps.dem import collision_time
+    from taichi_mps.solids.dem import collision_time
 
     gap0 = 5e-4
     dem = make_dem(make_case([{"center": [0.2, R + gap0], "diameter": D}], e_wall=e, gravity=(0.0, 0.0)))
@@ -372,7 +372,7 @@ def test_removed_gate_holds_then_releases():
 def test_substep_selection():
     """auto: dt_dem <= t_coll / collision_resolution for the lightest pair; an outer step is split into the
     fewest equal sub-steps not longer than dt_dem. An integer solids.substeps is used as given."""
-    from taichi_mps.dem import collision_time
+    from taichi_mps.solids.dem import collision_time
 
     dem = make_dem(make_case([{"center": [0.25, 0.25], "diameter": D}]))
     assert dem.dt_dem <= collision_time(1.0e6, 0.5 * M, 0.5) / 40.0 * (1 + 1e-12)

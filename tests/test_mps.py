@@ -24,8 +24,8 @@ def _taichi():
 
 def lattice_fluid(nx=24, l0=0.01, scheme="cmps-hs", jitter=0.0, seed=0):
     """A square lattice of fluid particles (no walls) and its MPSFluid, neighbour list built."""
-    from taichi_mps.mps import MPSFluid
-    from taichi_mps.particles import ParticleSystem
+    from taichi_mps.fluid.mps import MPSFluid
+    from taichi_mps.fluid.particles import ParticleSystem
 
     ii, jj = np.meshgrid(np.arange(nx), np.arange(nx), indexing="ij")
     pos = np.stack([(ii.ravel() + 0.5) * l0, (jj.ravel() + 0.5) * l0], 1)
@@ -148,7 +148,7 @@ def test_pcg_matches_direct_solver():
 def test_parallel_jacobi_pcg_path_matches_serial_mic():
     """The GPU code path (Jacobi-PCG with parallel kernels, forced here on the CPU) and the CPU path
     (serial MIC(0)-PCG) solve the same PPE: pressures agree to 1e-7 relative at tolerance 1e-10."""
-    from taichi_mps.ppe import PCGSolver
+    from taichi_mps.fluid.ppe import PCGSolver
     from taichi_mps.simulation import Simulation
 
     p = []

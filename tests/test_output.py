@@ -11,11 +11,11 @@ import meshio
 import numpy as np
 import pytest
 
-from taichi_mps import output
-from taichi_mps.output import (CheckpointError, CsvLog, VtuSeries, atomic_path, atomic_write_bytes,
+from taichi_mps.io import output
+from taichi_mps.io.output import (CheckpointError, CsvLog, VtuSeries, atomic_path, atomic_write_bytes,
                                atomic_write_text, load_checkpoint, prepare_output_dir, read_csv,
                                save_checkpoint, write_run_info, write_vtu)
-from taichi_mps.progress import Progress
+from taichi_mps.io.progress import Progress
 
 
 def _leftovers(d):

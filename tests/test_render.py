@@ -8,9 +8,9 @@ import zlib
 import numpy as np
 import pytest
 
-from taichi_mps import render
+from taichi_mps.io import render
 from taichi_mps.backend import init_taichi
-from taichi_mps.render import (DISK_COLOR, DUMMY_COLOR, FLUID_COLOR, WALL_COLOR, FrameRenderer, _VIRIDIS, colormap)
+from taichi_mps.io.render import (DISK_COLOR, DUMMY_COLOR, FLUID_COLOR, WALL_COLOR, FrameRenderer, _VIRIDIS, colormap)
 
 
 @pytest.fixture(scope="module", autouse=True)
@@ -240,7 +240,7 @@ def test_no_vulkan_driver_subprocess(tmp_path):
         "import numpy as np, sys\n"
         "from taichi_mps.backend import init_taichi\n"
         "init_taichi('cpu', 'f64', 2)\n"
-        "from taichi_mps.render import FrameRenderer\n"
+        "from taichi_mps.io.render import FrameRenderer\n"
         "r = FrameRenderer((120, 80), (0.0, 1.5, 0.0, 1.0))\n"
         "ok = r.render(sys.argv[1], np.array([[0.5, 0.5], [1.0, 0.2]]), np.array([0, 1]), np.array([1.0, 0.0]))\n"
         "print('BACKEND', r.backend, ok)\n"

@@ -84,7 +84,7 @@ def worker(cfg: dict) -> dict:
     phases = {k: v / n * 1e3 for k, v in sim.phase_time.items() if k != "dem"}
     phases["other"] = wall_sync / n * 1e3 - sum(phases.values())
     # output cost: one VTU of all particles (written once per output time, not per step)
-    from taichi_mps.output import write_vtu
+    from taichi_mps.io.output import write_vtu
     import tempfile
     st = sim.ps.state_numpy()
     with tempfile.TemporaryDirectory() as d:

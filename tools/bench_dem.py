@@ -55,7 +55,7 @@ def packing_case(n: int, precision: str = "f64"):
 
 
 def bench_one(n: int, steps: int, mode: str = "auto", precision: str = "f64") -> dict:
-    from taichi_mps.dem import DEM
+    from taichi_mps.solids.dem import DEM
 
     case = packing_case(n, precision)
     dem = DEM(case, mode=mode)

@@ -11,7 +11,7 @@ import math
 import numpy as np
 import taichi as ti
 
-from .geometry import DUMMY, FLUID, GHOST, WALL  # noqa: F401  (re-exported for kernels)
+from ..geometry import DUMMY, FLUID, GHOST, WALL  # noqa: F401  (re-exported for kernels)
 
 
 class NeighbourOverflow(RuntimeError):

@@ -51,7 +51,7 @@ import numpy as np
 import taichi as ti
 
 from .gates import GateMotion, gate_kinematics
-from .geometry import expand_cylinders
+from ..geometry import expand_cylinders
 
 BIG = 1.0e30                 # "infinite" extent of the tank walls
 FUSED_MAX_BODIES = 1500      # CPU: fuse all sub-steps into one serial kernel below this many bodies

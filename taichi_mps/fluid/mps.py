@@ -23,7 +23,7 @@ Choices (documented in the README):
 import numpy as np
 import taichi as ti
 
-from .geometry import DUMMY, FLUID, GHOST, WALL, lattice_constants
+from ..geometry import DUMMY, FLUID, GHOST, WALL, lattice_constants
 from .particles import ParticleSystem
 
 

@@ -552,7 +552,7 @@ def _version(dist: str) -> Optional[str]:
 def run_info(extra: Optional[Mapping[str, Any]] = None) -> dict:
     """The dictionary :func:`write_run_info` writes."""
     try:
-        from . import __version__ as own_version  # type: ignore[attr-defined]
+        from .. import __version__ as own_version  # type: ignore[attr-defined]
     except ImportError:
         own_version = _version("taichi-mps")
     info: dict[str, Any] = {

@@ -1,0 +1,1 @@
+"""Solid-liquid interaction models (paper section 2-2)."""

@@ -1,0 +1,1 @@
+"""Liquid: particle storage and neighbour search, MPS / CMPS-HS operators, pressure Poisson solvers."""

@@ -1,0 +1,1 @@
+"""Output: files (VTU, CSV, checkpoints), frames, progress."""

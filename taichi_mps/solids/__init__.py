@@ -1,0 +1,1 @@
+"""Solids: DEM for rigid cylinders and gate kinematics."""
