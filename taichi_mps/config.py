@@ -184,6 +184,12 @@ class GateConfig:
 
 
 @dataclass(frozen=True)
+class CouplingConfig:
+    model: Literal["two_fluid", "overlap_single", "overlap_mixed"] = "overlap_mixed"
+    overlap_fraction: Literal["exact", "ramp"] = "exact"   # overlap models: circle-cell area or distance ramp
+
+
+@dataclass(frozen=True)
 class CaseConfig:
     domain: DomainConfig
     time: TimeConfig
@@ -192,6 +198,7 @@ class CaseConfig:
     fluid: Optional[FluidConfig] = None
     mps: MPSConfig = _sub(MPSConfig)
     solids: Optional[SolidsConfig] = None
+    coupling: Optional[CouplingConfig] = None
     gates: list[GateConfig] = _num([])
     gravity: tuple[float, float] = (0.0, -9.81)
     output: OutputConfig = _sub(OutputConfig)
@@ -382,6 +389,7 @@ def _check_case(case: CaseConfig, errors: list[str]):
             errors.append(f"gates[{i}].x: {g.x} lies outside the tank (0, {W})")
         if g.height > H + 1e-12:
             errors.append(f"gates[{i}].height: {g.height} is higher than the tank ({H})")
+    ok = True
     if case.solids is not None:
         s = case.solids
         if isinstance(s.substeps, int) and s.substeps < 1:
@@ -429,9 +437,20 @@ def _check_case(case: CaseConfig, errors: list[str]):
                 if b.x[0] < g.x + thick - 1e-9 and b.x[1] > g.x + 1e-9 and b.y[0] < g.height - 1e-9:
                     errors.append(f"fluid.blocks[{i}]: overlaps the plate of gates[{gi}] "
                                   f"(x in [{g.x}, {g.x + thick:.4g}], y < {g.height})")
-    if case.fluid is not None and case.solids is not None:
-        errors.append("solids: a case with both fluid and solids needs a solid-liquid interaction model, "
-                      "which this version does not have yet; run the fluid or the solids alone")
+    if case.coupling is not None and (case.fluid is None or case.solids is None):
+        missing = "fluid" if case.fluid is None else "solids"
+        errors.append(f"coupling: a solid-liquid interaction model needs both 'fluid' and 'solids'; "
+                      f"this case has no '{missing}' section (remove 'coupling' or add '{missing}')")
+    if case.fluid is not None and case.solids is not None and ok:
+        from .coupling import MIN_RESOLUTION
+        disks, owner = expand_cylinders(case.solids)
+        for k, (x, y, r) in enumerate(disks):
+            if 2 * r / l0 < MIN_RESOLUTION - 1e-9:
+                errors.append(f"solids.cylinders[{owner[k]}]: diameter {2 * r:g} m is {2 * r / l0:.3g} particle "
+                              f"spacings; the coupling models need D / l0 >= {MIN_RESOLUTION:g} (a smaller disk "
+                              f"covers too few particles to carry a force): use domain.particle_spacing <= "
+                              f"{2 * r / MIN_RESOLUTION:.4g}")
+                break
 
 
 # ---------------------------------------------------------------------------------------------

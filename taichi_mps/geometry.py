@@ -12,8 +12,9 @@ import math
 
 import numpy as np
 
-FLUID, WALL, DUMMY, GHOST = 0, 1, 2, 3
-TYPE_NAMES = {FLUID: "fluid", WALL: "wall", DUMMY: "dummy", GHOST: "ghost"}
+FLUID, WALL, DUMMY, GHOST, SOLID = 0, 1, 2, 3, 4
+TYPE_NAMES = {FLUID: "fluid", WALL: "wall", DUMMY: "dummy", GHOST: "ghost", SOLID: "solid"}
+# SOLID: a particle of a rigid cylinder (two-fluid coupling model): moves, joins the PPE, counts in n
 
 
 def lattice_constants(re: float, dim: int = 2) -> tuple[float, float]:
@@ -111,3 +112,14 @@ def cylinder_overlaps(disks: np.ndarray, rel_tol: float = 1e-9) -> list[tuple[in
         for k in np.nonzero(depth > tol)[0]:
             out.append((a, a + 1 + int(k), float(depth[k])))
     return out
+
+
+def disk_lattice_nodes(center, radius: float, l0: float) -> np.ndarray:
+    """Lattice nodes ((i + 1/2) l0, (j + 1/2) l0) strictly inside a disk (two-fluid solid particles)."""
+    cx, cy = center
+    i0, i1 = int(math.floor((cx - radius) / l0)) - 1, int(math.ceil((cx + radius) / l0)) + 1
+    j0, j1 = int(math.floor((cy - radius) / l0)) - 1, int(math.ceil((cy + radius) / l0)) + 1
+    ii, jj = np.meshgrid(np.arange(i0, i1 + 1), np.arange(j0, j1 + 1), indexing="ij")
+    pts = np.stack([(ii.ravel() + 0.5) * l0, (jj.ravel() + 0.5) * l0], 1)
+    inside = (pts[:, 0] - cx) ** 2 + (pts[:, 1] - cy) ** 2 < radius ** 2
+    return pts[inside]

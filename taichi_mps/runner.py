@@ -34,6 +34,9 @@ log = logging.getLogger("taichi_mps")
 FLUID_COLUMNS = ["ppe_iterations", "ppe_residual", "max_speed", "kinetic_energy", "potential_energy",
                  "front_x", "mean_pressure", "max_pressure", "fluid_particles", "lost_particles"]
 DEM_COLUMNS = ["dem_com_x", "dem_com_y", "dem_kinetic_energy", "dem_max_overlap"]
+COUPLING_COLUMNS = ["momentum_x", "momentum_y", "coupling_share"]
+CYLINDER_COLUMNS = ["id", "t", "x", "y", "angle", "u", "v", "omega", "contact_fx", "contact_fy", "contact_torque"]
+HYDRO_COLUMNS = ["fx", "fy", "torque"]   # hydrodynamic force [N/m] and torque [N m/m] of the coupling
 
 
 def setup_logging(out_dir: Path | None, verbose: bool = False):
@@ -104,10 +107,13 @@ class Runner:
             columns += FLUID_COLUMNS
         if sim.dem is not None:
             columns += DEM_COLUMNS
+        if sim.coupling is not None:
+            columns += COUPLING_COLUMNS
         self.csv = CsvLog(self.out / "diagnostics.csv", columns)
         self.series = VtuSeries(self.out / "particles.vtu.series") if sim.fluid is not None else None
         self.cyl_series = VtuSeries(self.out / "cylinders.vtu.series") if sim.dem is not None else None
-        self.cyl_csv = (CsvLog(self.out / "cylinders.csv", ["id", "t", "x", "y", "angle", "u", "v", "omega"])
+        self.cyl_csv = (CsvLog(self.out / "cylinders.csv",
+                               CYLINDER_COLUMNS + (HYDRO_COLUMNS if sim.coupling is not None else []))
                         if sim.dem is not None else None)
         self.renderer = self._make_renderer() if case.output.frames.enabled else None
 
@@ -237,9 +243,13 @@ class Runner:
             nd = sim.fluid.number_density.to_numpy()
             if self.case.output.vtu:
                 name = f"vtu/particles_{index:06d}.vtu"
-                write_vtu(self.out / name, st["pos"], {
-                    "velocity": st["vel"], "pressure": st["pressure"], "number_density": nd / sim.fluid.n0,
-                    "type": st["type"]}, time=sim.t)
+                fields = {"velocity": st["vel"], "pressure": st["pressure"], "number_density": nd / sim.fluid.n0,
+                          "type": st["type"]}
+                if sim.coupling is not None:
+                    fields.update(sim.coupling.particle_fields())
+                if sim.fluid.variable_density:
+                    fields["density"] = sim.fluid.density.to_numpy()
+                write_vtu(self.out / name, st["pos"], fields, time=sim.t)
                 self.series.add(name, sim.t)
         if sim.dem is not None:
             com = sim.dem.center_of_mass()
@@ -247,15 +257,23 @@ class Runner:
                         "dem_kinetic_energy": sim.dem.kinetic_energy(), "dem_max_overlap": sim.dem.max_overlap()})
             s = sim.dem.state_numpy()
             disks = np.stack([s["x"], s["y"], s["radius"]], 1)
+            contact, contact_torque = sim.dem.force.to_numpy(), sim.dem.torque.to_numpy()
+            hydro = sim.coupling.body_fields() if sim.coupling is not None else {}
             for k in range(len(s["x"])):
-                self.cyl_csv.append({"id": k, "t": sim.t, "x": s["x"][k], "y": s["y"][k], "angle": s["angle"][k],
-                                     "u": s["u"][k], "v": s["v"][k], "omega": s["omega"][k]})
+                r = {"id": k, "t": sim.t, "x": s["x"][k], "y": s["y"][k], "angle": s["angle"][k],
+                     "u": s["u"][k], "v": s["v"][k], "omega": s["omega"][k], "contact_fx": contact[k, 0],
+                     "contact_fy": contact[k, 1], "contact_torque": contact_torque[k]}
+                r.update({key: v[k] for key, v in hydro.items()})
+                self.cyl_csv.append(r)
             if self.case.output.vtu:
                 name = f"vtu/cylinders_{index:06d}.vtu"
                 write_vtu(self.out / name, disks[:, :2], {
                     "radius": s["radius"], "velocity": np.stack([s["u"], s["v"]], 1),
                     "angle": s["angle"], "omega": s["omega"]}, time=sim.t)
                 self.cyl_series.add(name, sim.t)
+        if sim.coupling is not None:
+            p = sim.momentum()
+            row.update({"momentum_x": p[0], "momentum_y": p[1], "coupling_share": sim.coupling_share()})
         self.csv.append(row)
         if self.renderer is not None:
             path = self.out / "frames" / f"frame_{index:06d}.png"

@@ -1,7 +1,16 @@
 """The scene: builds only the components a case needs and advances them in time.
 
 A case with no ``solids`` compiles no DEM; a case with no ``fluid`` allocates no MPS particle and runs
-the DEM alone with its own step.
+the DEM alone with its own step. A case with both couples them with the model of ``coupling.model``
+(:mod:`taichi_mps.coupling`); only that model is compiled. One coupled step (``Simulation.step``):
+
+    1. fluid predict: u* = u + dt (nu lap u + g), r* = r + dt u*, neighbour list at r*   (eqs. 6, 11, 19)
+    2. coupling: phi, the interaction force f_int / F_int, mixture density            (eqs. 14-17, 22)
+    3. pressure: PPE (variable density for two_fluid and overlap_mixed), collision first
+    4. correction: u = u* - (dt / rho_i) grad p, r = r* + dt (u - u*)
+    5. hydrodynamic force and torque on each body                                     (eqs. 8-9, 12-13, 20-21)
+    6. DEM sub-steps with that force and torque held constant, plus contacts
+    7. new body motion handed back to the liquid (two_fluid: rigid reset of the solid particles)
 """
 from __future__ import annotations
 
@@ -13,7 +22,8 @@ import numpy as np
 
 from .backend import init_from_config
 from .config import CaseConfig
-from .geometry import DUMMY, FLUID, WALL, block_particles, gate_particles, tank_particles
+from .geometry import (DUMMY, FLUID, SOLID, WALL, block_particles, expand_cylinders, gate_particles,
+                       tank_particles)
 
 log = logging.getLogger("taichi_mps")
 
@@ -22,17 +32,25 @@ class SimulationDiverged(RuntimeError):
     pass
 
 
-def build_fluid_particles(case: CaseConfig) -> tuple[np.ndarray, np.ndarray, list[tuple[int, int]]]:
-    """All MPS particles: fluid blocks, tank walls, gate walls. Returns positions, types, gate index ranges."""
+def build_fluid_particles(case: CaseConfig, solid: np.ndarray | None = None
+                          ) -> tuple[np.ndarray, np.ndarray, list[tuple[int, int]]]:
+    """All MPS particles: fluid blocks, then ``solid`` particles (two-fluid cylinders, which replace the
+    fluid on their lattice nodes), tank walls, gate walls. Returns positions, types, gate index ranges."""
     d = case.domain
     l0 = d.particle_spacing
     blocks = [block_particles(b.x, b.y, l0) for b in case.fluid.blocks]
-    fluid = np.unique(np.round(np.concatenate(blocks) / (0.5 * l0)).astype(np.int64), axis=0) * (0.5 * l0)
+    keys = np.unique(np.round(np.concatenate(blocks) / (0.5 * l0)).astype(np.int64), axis=0)
+    if solid is not None and len(solid):
+        taken = {tuple(k) for k in np.round(solid / (0.5 * l0)).astype(np.int64)}
+        keys = keys[[tuple(k) not in taken for k in keys]]
+    else:
+        solid = np.zeros((0, 2))
+    fluid = keys * (0.5 * l0)
     walls, wtypes = tank_particles(d.tank.width, d.tank.height, l0, d.wall_layers, d.dummy_layers)
-    pos = [fluid, walls]
-    types = [np.full(len(fluid), FLUID, np.int32), wtypes]
+    pos = [fluid, solid, walls]
+    types = [np.full(len(fluid), FLUID, np.int32), np.full(len(solid), SOLID, np.int32), wtypes]
     gate_ranges = []
-    start = len(fluid) + len(walls)
+    start = len(fluid) + len(solid) + len(walls)
     for g in case.gates:
         gp, gt = gate_particles(g.x, g.height, l0, d.wall_layers, d.dummy_layers)
         pos.append(gp)
@@ -62,21 +80,32 @@ class Simulation:
         self.fluid = None
         self.solver = None
         self.dem = None
+        self.coupling = None
+        self.coupling_model = None
+        self.coupling_wall = 0.0   # wall time in the coupling hooks [s]
+        self.step_wall = 0.0       # wall time in step() [s]
         self.gates = []
         self.gate_ranges = []
         l0 = case.domain.particle_spacing
         self.l0 = l0
         self.phase_time = {"neighbours": 0.0, "explicit": 0.0, "ppe_assembly": 0.0, "ppe_solve": 0.0,
-                           "projection": 0.0, "dem": 0.0}
+                           "projection": 0.0, "coupling": 0.0, "dem": 0.0}
         self.timing = False
         if case.gates:
             from .solids.gates import GateMotion
             self.gates = [GateMotion(g, l0) for g in case.gates]
-        if case.fluid is not None:
-            self._build_fluid()
         if case.solids is not None:
             from .solids.dem import DEM
             self.dem = DEM(case)
+        if case.fluid is not None and case.solids is not None:
+            from .config import CouplingConfig
+            self.coupling_config = case.coupling or CouplingConfig()
+            self.coupling_model = self.coupling_config.model
+            if case.coupling is None:
+                log.info("fluid and solids without a 'coupling' section: using the default model %s "
+                         "(set coupling.model to two_fluid, overlap_single or overlap_mixed)", self.coupling_model)
+        if case.fluid is not None:
+            self._build_fluid()
 
     # ------------------------------------------------------------------------------------------
     def _build_fluid(self):
@@ -87,7 +116,11 @@ class Simulation:
         case = self.case
         d = case.domain
         l0 = d.particle_spacing
-        positions, types, self.gate_ranges = build_fluid_particles(case)
+        solid, body_of = None, None
+        if self.coupling_model == "two_fluid":
+            from .coupling.two_fluid import solid_particles
+            solid, body_of = solid_particles(expand_cylinders(case.solids)[0], l0)
+        positions, types, self.gate_ranges = build_fluid_particles(case, solid)
         layers = d.wall_layers + d.dummy_layers
         lo = (-(layers + 1) * l0, -(layers + 1) * l0)
         top = max([d.tank.height] + [g.height for g in case.gates])
@@ -99,7 +132,7 @@ class Simulation:
                               radius_laplacian=m.radius_laplacian, surface_threshold=m.surface_threshold,
                               relaxation=m.relaxation, density_correction=m.density_correction,
                               wall_source=m.wall_source, gradient=m.gradient, source=m.source,
-                              collision=m.collision)
+                              collision=m.collision, variable_density=self._variable_density())
         self.solver = make_pressure_solver(self.fluid, m.pressure_solver, case.backend.arch)
         if case.backend.arch != "cpu":
             from .backend import BackendError
@@ -109,13 +142,24 @@ class Simulation:
                 raise BackendError(f"backend.arch: {case.backend.arch} built a wrong neighbour list on this "
                                    f"machine ({bad} of 256 sampled particles differ from a brute-force count); "
                                    "its driver miscompiles the kernel: use arch cpu (or cuda)")
+        if self.coupling_model is not None:
+            from .coupling import make_coupling
+            first = int((types == FLUID).sum())
+            self.coupling = make_coupling(self.coupling_model, self.fluid, self.dem, self.coupling_config,
+                                          case.solids.density, (first, first + int((types == SOLID).sum())),
+                                          body_of)
         self.num_fluid = int((types == FLUID).sum())
+        self.num_solid = int((types == SOLID).sum())
         self.num_wall = int((types == WALL).sum())
         self.num_dummy = int((types == DUMMY).sum())
         self.max_speed = 0.0
         self.fluid_top = max(b.y[1] for b in case.fluid.blocks)   # H of the reference speed and colour ranges
         g = math.hypot(*case.gravity)
         self.reference_speed = case.time.reference_speed or math.sqrt(2.0 * g * self.fluid_top)
+
+    def _variable_density(self) -> bool:
+        from .coupling import needs_variable_density
+        return self.coupling_model is not None and needs_variable_density(self.coupling_model)
 
     def describe(self) -> str:
         parts = []
@@ -125,6 +169,9 @@ class Simulation:
                          f"(l0 = {self.l0:g} m, {m.scheme}, {m.pressure_solver.method})")
         if self.dem is not None:
             parts.append(f"{self.dem.num_bodies} cylinders (DEM sub-step {self.dem.dt_dem:.3g} s)")
+        if self.coupling is not None:
+            parts.append(f"coupling {self.coupling_model}"
+                         + (f" ({self.num_solid} solid particles)" if self.num_solid else ""))
         return "; ".join(parts)
 
     # ------------------------------------------------------------------------------------------
@@ -178,6 +225,11 @@ class Simulation:
         t0 = self._tick("explicit", t0)
         ps.build_neighbour_list()
         t0 = self._tick("neighbours", t0)
+        if self.coupling is not None:
+            c0 = _time.perf_counter()
+            self.coupling.after_predict(dt)
+            self.coupling_wall += _time.perf_counter() - c0
+            t0 = self._tick("coupling", t0)
         if fluid.collision:
             fluid.particle_collision(dt)
         fluid.assemble_ppe(dt)
@@ -193,21 +245,38 @@ class Simulation:
                             self.t, self.last_ppe[1], tol, self.last_ppe[0], self.unconverged)
         fluid.correct(dt)
         self.max_speed = math.sqrt(fluid.max_speed_sq[None])
-        self._tick("projection", t0)
+        t0 = self._tick("projection", t0)
+        if self.coupling is not None:
+            c0 = _time.perf_counter()
+            self.coupling.body_forces(dt)
+            self.coupling_wall += _time.perf_counter() - c0
+            self._tick("coupling", t0)
         if not math.isfinite(self.max_speed) or self.max_speed > 1e3:
             raise SimulationDiverged(f"fluid speed {self.max_speed:.3g} m/s at t = {self.t:.6g} s: the run blew up")
 
+    def coupling_share(self) -> float:
+        """Share of the stepping wall time spent in the coupling hooks so far (CPU kernels run synchronously,
+        so no device sync is needed to time them there)."""
+        return self.coupling_wall / self.step_wall if self.step_wall > 0 else 0.0
+
     def step(self, t_limit: float | None = None) -> float:
+        s0 = _time.perf_counter()
         dt = self.choose_dt(t_limit)
         if self.fluid is not None:
             self.fluid_step(dt)
         if self.dem is not None:
             t0 = _time.perf_counter() if self.timing else 0.0
             self.dem.advance(self.t, dt)
-            self._tick("dem", t0)
+            t0 = self._tick("dem", t0)
+            if self.coupling is not None:
+                c0 = _time.perf_counter()
+                self.coupling.after_dem(dt)
+                self.coupling_wall += _time.perf_counter() - c0
+                self._tick("coupling", t0)
         self.dt = dt
         self.t += dt
         self.steps += 1
+        self.step_wall += _time.perf_counter() - s0
         return dt
 
     def advance_to(self, t_end: float):
@@ -235,7 +304,23 @@ class Simulation:
             s["fluid/max_speed"] = np.array(self.max_speed)
         if self.dem is not None:
             s.update({f"dem/{k}": v for k, v in self.dem.state_numpy().items()})
+        if self.coupling is not None:
+            s.update({f"coupling/{k}": v for k, v in self.coupling.state_numpy().items()})
         return s
+
+    def momentum(self) -> np.ndarray:
+        """Total momentum [kg m/s per m] of liquid and solids: with a coupling model the liquid outside the
+        bodies (overlap models: weighted by 1 - phi) plus M_b U_b of every body."""
+        p = np.zeros(2)
+        if self.coupling is not None:
+            p += self.coupling.liquid_momentum()
+        elif self.fluid is not None:
+            m = self.case.fluid.density * self.l0 ** self.ps.dim
+            st = self.ps.state_numpy()
+            p += m * st["vel"][st["type"] == FLUID].sum(0)
+        if self.dem is not None:
+            p += (self.dem.mass.to_numpy()[:, None] * self.dem.vel.to_numpy()).sum(0)
+        return p
 
     def load_state(self, s: dict):
         self.t = float(s["t"]); self.steps = int(s["steps"]); self.dt = float(s["dt"])
@@ -244,3 +329,5 @@ class Simulation:
             self.max_speed = float(s["fluid/max_speed"])
         if self.dem is not None:
             self.dem.load_state({k[4:]: v for k, v in s.items() if k.startswith("dem/")})
+        if self.coupling is not None:
+            self.coupling.load_state({k[9:]: v for k, v in s.items() if k.startswith("coupling/")})

@@ -67,3 +67,201 @@ def still_column(mps: dict | None = None, width: float = 0.1, T: float = 3.0, t_
 def rms_rel(Z, Zref) -> float:
     Z, Zref = np.asarray(Z), np.asarray(Zref)
     return float(np.sqrt(np.mean(((Z - Zref) / Zref) ** 2)))
+
+
+# ---------------------------------------------------------------------------------------------
+# Coupled scenarios (solid-liquid interaction models)
+# ---------------------------------------------------------------------------------------------
+def coupled_case(model: str, *, width: float, height: float, water: float | None, l0: float, cylinders: list,
+                 density: float, t_end: float, gravity=(0.0, -9.81), threads: int = 2, solids: dict | None = None,
+                 fluid_blocks: list | None = None, mps: dict | None = None, overlap_fraction: str = "exact"):
+    """A tank width x height with water up to ``water`` (or ``fluid_blocks``) and disks
+    ``[(x, y, D), ...]`` of density ``density`` coupled by ``model``."""
+    blocks = fluid_blocks if fluid_blocks is not None else [{"x": [0.0, width], "y": [0.0, water]}]
+    s = {"density": density, "cylinders": [{"center": [x, y], "diameter": D} for x, y, D in cylinders]}
+    s.update(solids or {})
+    return case_from_dict({"backend": {"threads": threads},
+                           "domain": {"tank": {"width": width, "height": height}, "particle_spacing": l0},
+                           "fluid": {"blocks": blocks}, "solids": s, "mps": dict(mps or {}),
+                           "coupling": {"model": model, "overlap_fraction": overlap_fraction},
+                           "gravity": list(gravity), "time": {"end": t_end}})
+
+
+def relax(sim, t_hold: float):
+    """Prepare still water: for t_hold, hold every body at its start (DEM state reset each step) and set the
+    liquid velocity to zero after each step (dynamic relaxation), so the start-up transient of the pressure
+    field has gone before the bodies are released."""
+    pos0 = sim.dem.pos.to_numpy().copy()
+    while sim.t < t_hold - 1e-12:
+        sim.step(t_hold)
+        sim.ps.vel.fill(0.0)
+        sim.dem.pos.from_numpy(pos0)
+        sim.dem.vel.fill(0.0)
+        sim.dem.omega.fill(0.0)
+        sim.dem.angle.fill(0.0)
+        if sim.coupling_model == "two_fluid":
+            sim.coupling.after_dem(0.0)   # solid particles back to the held rigid position
+
+
+def water_level(sim, exclude_x: tuple[float, float] | None = None) -> float:
+    """Height [m] where the liquid's hydrostatic pressure vanishes: the mean of y + p / (rho g) over liquid
+    particles at least 3 l0 below the surface and outside ``exclude_x``. This is the free surface the
+    pressure field (and so the buoyancy) sees; MPS puts p = 0 on the top particles' centres, l0/2 below the
+    top of their cells, so it lies about l0/2 below the particle-counted level."""
+    st = sim.ps.state_numpy()
+    fluid = st["type"] == FLUID
+    pos, p = st["pos"][fluid], st["pressure"][fluid]
+    if exclude_x is not None:
+        keep = (pos[:, 0] < exclude_x[0]) | (pos[:, 0] > exclude_x[1])
+        pos, p = pos[keep], p[keep]
+    rho_g = sim.case.fluid.density * math.hypot(*sim.case.gravity)
+    h = pos[:, 1] + p / rho_g
+    deep = pos[:, 1] < np.median(h) - 3.0 * sim.l0
+    return float(np.mean(h[deep]))
+
+
+def neutral_cylinder(model: str, D_over_l0: float = 5.0, t_hold: float = 0.3, T: float = 1.0, threads: int = 2):
+    """Neutrally buoyant disk (D = 1 cm) at mid-depth of still water 6 cm deep: the largest drift from its
+    release position over T seconds, in units of D."""
+    from .simulation import Simulation
+    D = 0.01
+    sim = Simulation(coupled_case(model, width=0.06, height=0.08, water=0.06, l0=D / D_over_l0,
+                                  cylinders=[(0.03, 0.03, D)], density=1000.0, t_end=t_hold + T, threads=threads))
+    relax(sim, t_hold)
+    ref = sim.dem.pos.to_numpy()[0].copy()
+    drift = 0.0
+    while sim.t < t_hold + T - 1e-12:
+        sim.step(t_hold + T)
+        drift = max(drift, float(np.linalg.norm(sim.dem.pos.to_numpy()[0] - ref)))
+    return {"drift": drift / D, "steps": sim.steps}
+
+
+def archimedes_draft(s: float) -> float:
+    """Draft / R of a floating 2D disk of density ratio s: the submerged area fraction
+    (theta - sin theta) / (2 pi) = s (physics.md section 6) solved for theta, draft = R (1 - cos(theta/2))."""
+    lo, hi = 0.0, 2.0 * math.pi
+    for _ in range(100):
+        mid = 0.5 * (lo + hi)
+        if (mid - math.sin(mid)) / (2.0 * math.pi) < s:
+            lo = mid
+        else:
+            hi = mid
+    return 1.0 - math.cos(0.5 * lo)
+
+
+def floating_cylinder(model: str, s: float = 0.5, D_over_l0: float = 8.0, T: float = 0.8, t_hold: float = 0.2,
+                      threads: int = 2):
+    """Disk D = 1 cm of density ratio s released 0.3 R above its Archimedes position in water 4 cm deep
+    (tank 8 cm): mean draft over the last 0.2 s against the Archimedes draft (in units of R), and the
+    heave range (max - min of y) over the first and the last third of the run (in units of R)."""
+    from .simulation import Simulation
+    D, H, W = 0.01, 0.04, 0.08
+    R = 0.5 * D
+    y0 = H + R - archimedes_draft(s) * R + 0.3 * R
+    sim = Simulation(coupled_case(model, width=W, height=0.07, water=H, l0=D / D_over_l0,
+                                  cylinders=[(0.5 * W, y0, D)], density=1000.0 * s, t_end=t_hold + T,
+                                  threads=threads))
+    relax(sim, t_hold)
+    ts, ys = [], []
+    while sim.t < t_hold + T - 1e-12:
+        sim.step(t_hold + T)
+        ts.append(sim.t)
+        ys.append(float(sim.dem.pos.to_numpy()[0, 1]))
+    ts, ys = np.array(ts), np.array(ys)
+    level = water_level(sim, (0.5 * W - 3 * R, 0.5 * W + 3 * R))
+    draft = (level - (ys[ts > ts[-1] - 0.2].mean() - R)) / R
+    n = len(ys)
+    return {"draft": float(draft), "expected": archimedes_draft(s), "level": level,
+            "heave_first": float(np.ptp(ys[: n // 3]) / R), "heave_last": float(np.ptp(ys[2 * n // 3:]) / R),
+            "steps": sim.steps}
+
+
+def settling_cylinder(model: str, D_over_l0: float, s: float = 2.7, threads: int = 2, T: float = 0.6):
+    """Disk D = 1 cm, density ratio s, released at rest 14 cm above the floor of a tank 8 cm wide with water
+    16 cm deep: the terminal speed (mean fall speed over the 2 cm of fall before it comes within 1.5 D of the
+    floor), the drag coefficient it implies, C_D = 2 (rho_s - rho_l) g (pi D / 4) / (rho_l U^2), the
+    Reynolds number U D / nu, and the drift of the disk over the last 0.1 s (resting on the floor) [D]."""
+    from .simulation import Simulation
+    D, W, H = 0.01, 0.08, 0.16
+    sim = Simulation(coupled_case(model, width=W, height=0.18, water=H, l0=D / D_over_l0,
+                                  cylinders=[(0.5 * W, 0.14, D)], density=1000.0 * s, t_end=T, threads=threads,
+                                  solids={"contact": {"normal_stiffness": 1.0e6}}))
+    t_hold = 0.1
+    relax(sim, t_hold)
+    ts, ys, xs = [], [], []
+    while sim.t < T - 1e-12:
+        sim.step(T)
+        p = sim.dem.pos.to_numpy()[0]
+        ts.append(sim.t); xs.append(float(p[0])); ys.append(float(p[1]))
+    ts, xs, ys = map(np.array, (ts, xs, ys))
+    window = (ys < 2.0 * D + 1.5 * D) & (ys > 1.5 * D + 0.5 * D)   # the 2 cm above y = 2 D
+    U = float((ys[window][0] - ys[window][-1]) / (ts[window][-1] - ts[window][0])) if window.sum() > 2 else float("nan")
+    g = 9.81
+    cd = 2.0 * (s - 1.0) * g * math.pi * D / 4.0 / U ** 2 if U > 0 else float("nan")
+    last = ts > ts[-1] - 0.1
+    rest_drift = float(max(np.ptp(xs[last]), np.ptp(ys[last])) / D)
+    return {"U": U, "C_D": cd, "Re": U * D / 1.0e-6, "landed": bool(ys[-1] < 0.5 * D * 1.05),
+            "rest_drift": rest_drift, "steps": sim.steps}
+
+
+def momentum_exchange(model: str, D_over_l0: float = 6.0, U0: float = 0.1, T: float = 0.05, s: float = 2.7,
+                      threads: int = 2):
+    """No gravity: a free blob of still liquid (6 x 6 cm, clear of the walls) with a disk D = 1 cm at its
+    centre moving at U0 along x. Returns the largest change of the total momentum of liquid and solid over T,
+    relative to the initial momentum M U0 (no external force acts, so it should stay constant)."""
+    from .simulation import Simulation
+    D = 0.01
+    case = coupled_case(model, width=0.1, height=0.1, water=None, l0=D / D_over_l0, cylinders=[(0.05, 0.05, D)],
+                        density=1000.0 * s, t_end=T, gravity=(0.0, 0.0), threads=threads,
+                        fluid_blocks=[{"x": [0.02, 0.08], "y": [0.02, 0.08]}])
+    case = case_from_dict({**case.to_dict(), "time": {"end": T, "reference_speed": 4.0 * U0}})
+    sim = Simulation(case)
+    sim.dem.vel.from_numpy(np.array([[U0, 0.0]]))
+    if sim.coupling_model == "two_fluid":
+        sim.coupling.after_dem(0.0)
+    p0 = sim.momentum()
+    ref = float(sim.dem.mass.to_numpy()[0]) * U0
+    err = 0.0
+    while sim.t < T - 1e-12:
+        sim.step(T)
+        err = max(err, float(np.linalg.norm(sim.momentum() - p0)))
+    return {"error": err / ref, "body_u": float(sim.dem.vel.to_numpy()[0, 0]) / U0, "steps": sim.steps}
+
+
+def contact_in_water(model: str, D_over_l0: float = 6.0, v: float = 0.3, T: float = 0.12, threads: int = 2):
+    """No gravity, tank full of water: two disks D = 1 cm (aluminium) 0.05 D apart approach each other at
+    +-v. Returns the peak overlap [D] and the relative normal velocity after (positive: separating) [m/s]."""
+    from .simulation import Simulation
+    D = 0.01
+    case = coupled_case(model, width=0.08, height=0.06, water=0.06, l0=D / D_over_l0,
+                        cylinders=[(0.04 - 0.525 * D, 0.03, D), (0.04 + 0.525 * D, 0.03, D)], density=2700.0,
+                        t_end=T, gravity=(0.0, 0.0), threads=threads,
+                        solids={"contact": {"normal_stiffness": 1.0e6, "friction": 0.0}})
+    case = case_from_dict({**case.to_dict(), "time": {"end": T, "reference_speed": 1.0}})
+    sim = Simulation(case)
+    sim.dem.vel.from_numpy(np.array([[v, 0.0], [-v, 0.0]]))
+    if sim.coupling_model == "two_fluid":
+        sim.coupling.after_dem(0.0)
+    sim.dem.peak_overlap(reset=True)
+    while sim.t < T - 1e-12:
+        sim.step(T)
+    u = sim.dem.vel.to_numpy()
+    return {"peak_overlap": sim.dem.peak_overlap(), "separation_speed": float(u[1, 0] - u[0, 0]),
+            "gap": float(np.diff(sim.dem.pos.to_numpy()[:, 0])[0] - D) / D}
+
+
+def resting_cylinder(model: str, D_over_l0: float = 5.0, T: float = 0.5, threads: int = 2):
+    """Aluminium disk D = 1 cm resting on the floor under still water 4 cm deep: its largest displacement
+    over T after release [D]."""
+    from .simulation import Simulation
+    D = 0.01
+    sim = Simulation(coupled_case(model, width=0.06, height=0.06, water=0.04, l0=D / D_over_l0,
+                                  cylinders=[(0.03, 0.5 * D, D)], density=2700.0, t_end=0.2 + T, threads=threads,
+                                  solids={"contact": {"normal_stiffness": 1.0e6}}))
+    relax(sim, 0.2)
+    ref = sim.dem.pos.to_numpy()[0].copy()
+    drift = 0.0
+    while sim.t < 0.2 + T - 1e-12:
+        sim.step(0.2 + T)
+        drift = max(drift, float(np.linalg.norm(sim.dem.pos.to_numpy()[0] - ref)))
+    return {"drift": drift / D, "steps": sim.steps}

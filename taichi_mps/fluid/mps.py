@@ -18,12 +18,23 @@ Choices (documented in the README):
   * standard: gradient with phat_i = min p (Koshizuka) and the source -(gamma rho / dt^2)(n* - n0)/n0.
   * Negative pressure is clipped to 0 in the gradient (not in the stored solution).
   * Dummy particles count in n only; wall particles take part in the PPE and in the free-surface test.
+  * Particle roles (not types) decide what a particle does: ``moves_freely`` (fluid, and the solid
+    particles of the two-fluid model), ``in_pressure_field`` (those and walls: PPE rows, gradient and
+    Laplacian neighbours), every non-ghost particle counts in n.
+  * Variable density (``variable_density=True``, compiled only for the two-fluid and mixed-phase coupling
+    models): each particle carries rho_i. The PPE is div((1/rho) grad p) = source: the pair coefficient of
+    the Laplacian is scaled by 2 rho_l / (rho_i + rho_j), the harmonic mean of the mobilities 1/rho_i and
+    1/rho_j relative to 1/rho_l (the flux (1/rho) dp/dn is continuous across an interface, as for
+    conduction through two layers), which keeps A symmetric; the projection is u -= (dt/rho_i) grad p with
+    the same antisymmetric gradient, so pair forces stay equal and opposite (momentum conserved). The
+    viscous term is (mu_l/rho_i) lap u (one dynamic viscosity, mu_l = rho_l nu). The particle collision
+    exchanges momentum with the masses rho_i l0^d. With ``variable_density=False`` none of this is compiled.
 """
 
 import numpy as np
 import taichi as ti
 
-from ..geometry import DUMMY, FLUID, GHOST, WALL, lattice_constants
+from ..geometry import DUMMY, FLUID, GHOST, SOLID, WALL, lattice_constants
 from .particles import ParticleSystem
 
 
@@ -41,7 +52,7 @@ class MPSFluid:
     def __init__(self, ps: ParticleSystem, *, density: float, viscosity: float, gravity, scheme: str,
                  radius_gradient: float, radius_laplacian: float, surface_threshold: float,
                  relaxation: float, density_correction: float, wall_source: bool = False, collision=None,
-                 gradient: str = "auto", source: str = "auto"):
+                 gradient: str = "auto", source: str = "auto", variable_density: bool = False):
         self.ps = ps
         d = ps.dim
         l0 = ps.l0
@@ -79,14 +90,41 @@ class MPSFluid:
         self.coeff = ti.field(float, (n, K))      # off-diagonal magnitudes: A_ij = -coeff
         self.p_hat = ti.field(float, n)
         self.max_speed_sq = ti.field(float, ())
+        self.variable_density = bool(variable_density)
+        if self.variable_density:
+            self.density = ti.field(float, n)     # rho_i [kg/m^3]; set by the coupling model
+            self.density.fill(self.rho)
 
     # ------------------------------------------------------------------------------------------
     # Operators (eqs. 1-3, physics.md 1-3), each a sum over the neighbour list
     # ------------------------------------------------------------------------------------------
     @ti.func
     def in_pressure_field(self, j):
+        """Role: PPE row, gradient and Laplacian neighbour (fluid, wall and solid particles)."""
         t = self.ps.type[j]
-        return t == FLUID or t == WALL
+        return t == FLUID or t == WALL or t == SOLID
+
+    @ti.func
+    def moves_freely(self, i):
+        """Role: predicted and projected by the fluid step (fluid and two-fluid solid particles)."""
+        t = self.ps.type[i]
+        return t == FLUID or t == SOLID
+
+    @ti.func
+    def density_of(self, i):
+        """rho_i: the liquid's rho_l unless the scene needs per-particle density."""
+        rho = self.rho
+        if ti.static(self.variable_density):
+            rho = self.density[i]
+        return rho
+
+    @ti.func
+    def pair_mobility(self, i, j):
+        """2 rho_l / (rho_i + rho_j): the pair's mobility 1/rho relative to the liquid's (1 at uniform density)."""
+        m = 1.0
+        if ti.static(self.variable_density):
+            m = 2.0 * self.rho / (self.density[i] + self.density[j])
+        return m
 
     @ti.func
     def number_density_at(self, i):
@@ -183,8 +221,11 @@ class MPSFluid:
     def predict(self, dt: float):
         """Explicit part: u* = u + dt (nu lap(u) + g), r* = r + dt u* (walls move with their own velocity)."""
         for i in range(self.ps.n):
-            if self.ps.type[i] == FLUID:
-                self.vel_star[i] = self.ps.vel[i] + dt * (self.nu * self.laplacian(i, self.ps.vel) + self.gravity)
+            if self.moves_freely(i):
+                nu = self.nu
+                if ti.static(self.variable_density):
+                    nu = self.nu * self.rho / self.density[i]   # mu_l / rho_i
+                self.vel_star[i] = self.ps.vel[i] + dt * (nu * self.laplacian(i, self.ps.vel) + self.gravity)
             else:
                 self.vel_star[i] = self.ps.vel[i]
         for i in range(self.ps.n):
@@ -194,24 +235,29 @@ class MPSFluid:
     @ti.kernel
     def particle_collision(self, dt: float):
         """Pairs closer than collision_distance that approach exchange momentum with restitution e
-        (equal masses; walls count as infinitely heavy). Only compiled when mps.collision.enabled."""
+        (masses rho_i l0^d; walls count as infinitely heavy; two solid particles never collide: the DEM
+        handles body contact). Only compiled when mps.collision.enabled."""
         for i in range(self.ps.n):
             dv = ti.Vector.zero(float, self.dim)
-            if self.ps.type[i] == FLUID:
+            if self.moves_freely(i):
                 for k in range(self.ps.neighbour_count[i]):
                     j = self.ps.neighbours[i, k]
-                    if self.in_pressure_field(j):
+                    if self.in_pressure_field(j) and not (self.ps.type[i] == SOLID and self.ps.type[j] == SOLID):
                         rij = self.ps.pos[j] - self.ps.pos[i]
                         r = rij.norm()
                         if 0.0 < r < self.collision_distance:
                             e = rij / r
                             approach = (self.vel_star[i] - self.vel_star[j]).dot(e)
                             if approach > 0.0:
-                                share = 0.5 if self.ps.type[j] == FLUID else 1.0
+                                share = 1.0   # wall: infinitely heavy
+                                if self.moves_freely(j):
+                                    share = 0.5
+                                    if ti.static(self.variable_density):
+                                        share = self.density[j] / (self.density[i] + self.density[j])
                                 dv -= (1.0 + self.collision_restitution) * share * approach * e
             self.velocity_change[i] = dv
         for i in range(self.ps.n):
-            if self.ps.type[i] == FLUID:
+            if self.moves_freely(i):
                 self.vel_star[i] += self.velocity_change[i]
                 self.ps.pos[i] += dt * self.velocity_change[i]
 
@@ -225,7 +271,7 @@ class MPSFluid:
             b = 0.0
             inside = 0
             surface = 0
-            if t == FLUID or t == WALL:
+            if self.in_pressure_field(i):
                 n_star = self.number_density_at(i)
                 if n_star < self.beta * self.n0:
                     surface = 1
@@ -235,7 +281,7 @@ class MPSFluid:
                     if ti.static(self.hs_source):
                         # lap p = -(rho/(n0 dt)) Dn/Dt - c (rho/dt^2)(n*-n0)/n0   ->  b = -lap p
                         rate = 0.0
-                        if ti.static(self.wall_source) or t == FLUID:
+                        if ti.static(self.wall_source) or t != WALL:
                             rate = self.number_density_rate(i, self.vel_star)
                         b = self.rho / (self.n0 * dt) * rate \
                             + self.density_correction * self.rho / (dt * dt) * compress
@@ -255,7 +301,8 @@ class MPSFluid:
                     j = self.ps.neighbours[i, k]
                     c = 0.0
                     if self.in_pressure_field(j):
-                        c = self.lap_coeff * weight((self.ps.pos[j] - self.ps.pos[i]).norm(), self.re_lap)
+                        c = self.lap_coeff * weight((self.ps.pos[j] - self.ps.pos[i]).norm(), self.re_lap) \
+                            * self.pair_mobility(i, j)
                         diag += c
                         if not self.in_system[j]:
                             c = 0.0   # Dirichlet neighbour: p_j = 0 moves nothing to the right-hand side
@@ -272,19 +319,19 @@ class MPSFluid:
 
     @ti.kernel
     def correct(self, dt: float):
-        """u = u* - (dt/rho) grad(p) (CMPS or standard gradient), r = r* + dt (u - u*)."""
+        """u = u* - (dt/rho_i) grad(p) (CMPS or standard gradient), r = r* + dt (u - u*)."""
         if ti.static(not self.cmps_gradient):   # phat is the standard gradient's stabiliser only
             for i in range(self.ps.n):
                 self.p_hat[i] = self.local_minimum(i, self.ps.pressure)
         self.max_speed_sq[None] = 0.0
         for i in range(self.ps.n):
-            if self.ps.type[i] == FLUID:
-                u = self.vel_star[i] - dt / self.rho * self.pressure_gradient(i, self.ps.pressure, self.p_hat)
+            if self.moves_freely(i):
+                u = self.vel_star[i] - dt / self.density_of(i) * self.pressure_gradient(i, self.ps.pressure, self.p_hat)
                 self.ps.vel[i] = u
             elif self.ps.type[i] != GHOST:
                 self.ps.vel[i] = self.vel_star[i]
         for i in range(self.ps.n):
-            if self.ps.type[i] == FLUID:
+            if self.moves_freely(i):
                 self.ps.pos[i] += dt * (self.ps.vel[i] - self.vel_star[i])
                 ti.atomic_max(self.max_speed_sq[None], self.ps.vel[i].norm_sqr())
 

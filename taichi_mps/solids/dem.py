@@ -427,6 +427,12 @@ class DEM:
             self._contact_forces(t0 + s * h, h)
             self._integrate(h)
 
+    def set_mass_properties(self, mass: np.ndarray, inertia: np.ndarray):
+        """Coupling hook: per-body mass [kg/m] and moment of inertia [kg m^2/m] other than the uniform disk's
+        (the two-fluid model gives each body the mass of its particle group)."""
+        self.mass.from_numpy(np.asarray(mass, self._np_fp()))
+        self.inertia.from_numpy(np.asarray(inertia, self._np_fp()))
+
     # ------------------------------------------------------------------------------------------
     # Public stepping interface
     # ------------------------------------------------------------------------------------------

@@ -1,0 +1,23 @@
+"""Overlap model with mixed-phase tracking (paper section 2-2 (3), eqs. 16-22).
+
+As the single-phase model, but an overlapped liquid particle becomes a mixture particle:
+
+* density rho_bar_i = rho_l (1 - sum phi) + rho_s sum phi (eq. 16), carried into the predictor, the PPE
+  (variable-density form, ``fluid/mps.py``) and the projection, so the solid's inertia and weight act in
+  the pressure field and buoyancy comes out of it;
+* viscosity: one dynamic viscosity mu_l for both phases (the paper gives no solid viscosity; eq. 16 with
+  mu_s = mu_l), so the mixture's kinematic viscosity is mu_l / rho_bar;
+* velocity blended with the solid's local velocity, u~ = phi (u_s + r x omega_s) + (1 - phi) u (eq. 17),
+  applied to u^n; the interaction force of eq. 22 is the momentum this imposes,
+  F_int = rho_bar (u~ - u^n) / dt (the mixture's momentum after minus before the blend).
+
+The disk moves by eqs. 20-21 written as in ``overlap.py``: the pressure, viscous and collision force on the
+overlapped mixture, with the disk's exact weight rho_s g pi R^2 in place of the integral of rho_bar g
+(they differ in the partly covered cells, where rho_bar smears the weight over the cell, and above the
+free surface, where no mixture particle carries it).
+"""
+from .overlap import OverlapCoupling
+
+
+class OverlapMixed(OverlapCoupling):
+    mixed = True
