@@ -1,4 +1,5 @@
-# Dry collapse of the cylinder stack of Zhang et al. (2009), as read in ../shared/physics.md section 6:
+# Dry collapse of the cylinder stack of Zhang et al., J. Comput. Phys. 228 (2009) 2552-2565,
+# as reproduced in public codes (we did not have the paper):
 # 33 aluminium cylinders, D = 1 cm, rho_s = 2700 kg/m^3, 6 staggered rows (6, 5, 6, 5, 6, 5) in the
 # bottom-left corner of a 26 cm tank, held by a gate at x = 6 cm that is lifted at 2 m/s at t = 0.
 # No fluid: the DEM runs alone with its own step. Compare diagnostics.csv (dem_com_x, dem_com_y) and

@@ -3,7 +3,6 @@
 Each test names the physics it checks, the reference value and why its tolerance is what it is.
 """
 import math
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -14,7 +13,6 @@ from taichi_mps.config import case_from_dict
 from taichi_mps.geometry import FLUID, lattice_constants
 from taichi_mps.validation import read_martin_moyce, rms_rel, still_column, surge_front
 
-SHARED = Path(__file__).resolve().parents[1].parent / "shared"
 
 
 @pytest.fixture(autouse=True)
@@ -201,7 +199,7 @@ def test_hydrostatic_floor_noise_lower_with_cmps_hs(hydrostatic):
 
 
 def martin_moyce():
-    return read_martin_moyce(SHARED / "data" / "martin_moyce_1952_a2.25in.csv")
+    return read_martin_moyce()  # the copy shipped in taichi_mps/data/
 
 
 @pytest.fixture(scope="module")

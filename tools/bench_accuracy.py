@@ -6,7 +6,7 @@
 
 Column a x 2a (a = 0.05 m) against the left wall of a 5a x 2.4a tank. For each run: the surge front
 Z = z/a at the experiment's times T = t sqrt(2g/a) <= 3.5, the relative RMS error against
-../shared/data/martin_moyce_1952_a2.25in.csv, the RMS difference to the finest run of the same scheme
+the Martin & Moyce (1952) data shipped in taichi_mps/data/, the RMS difference to the finest run of the same scheme
 (self-convergence), wall time and steps. Prints a table, writes JSON (--json).
 """
 from __future__ import annotations
@@ -23,7 +23,6 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 os.environ.setdefault("TI_SKIP_VERSION_CHECK", "ON")
-DATA = ROOT.parent / "shared" / "data" / "martin_moyce_1952_a2.25in.csv"
 
 
 def front(n: int, scheme: str, T_samples, a: float = 0.05, threads: int = 2, tolerance: float = 1e-8):
@@ -47,7 +46,7 @@ def main():
     args = ap.parse_args()
     from taichi_mps.validation import read_martin_moyce, rms_rel
 
-    T, Zref = read_martin_moyce(DATA)
+    T, Zref = read_martin_moyce()
     m = T <= 3.5
     T, Zref = T[m], Zref[m]
     rows = []
