@@ -15,9 +15,10 @@ ROOT = Path(__file__).resolve().parents[1]
 
 # Built from pieces so this file does not match itself.
 _UP = r"\.\." + r"[/\\]"
+_SH = "sha" + "red"
 OUTSIDE = [
-    re.compile(_UP + "shared"),                          # ../shared/...
-    re.compile(r"""["']""" + "shared" + r"""["']"""),     # Path(...) / "shared"
+    re.compile(_UP + _SH),                               # a folder beside the repository, by relative path
+    re.compile(r"""["']""" + _SH + r"""["']"""),          # the same folder as a path component string
     re.compile("/" + "work" + "/"),                      # an absolute path of this machine
     re.compile(r"parents\[\d+\]\.parent\b"),             # the folder above the repository
     re.compile(r"ROOT\.parent\b"),
@@ -54,7 +55,7 @@ def test_no_reference_above_the_repository_root():
 
 def test_the_patterns_catch_what_they_are_for():
     """The check above can fail: each pattern matches the kind of line it is meant to catch."""
-    bad = ["see `.." + "/shared/physics.md`", 'ROOT / "' + 'shared" / "data"',
+    bad = ["see `../" + _SH + "/physics.md`", 'ROOT / "' + _SH + '" / "data"',
            "/wo" + "rk/shared/data/x.csv", "Path(__file__).resolve().parents[1]" + ".parent / 'x'",
            "DATA = ROOT" + ".parent / 'data'"]
     for line in bad:
@@ -64,7 +65,7 @@ def test_the_patterns_catch_what_they_are_for():
 
 
 def test_fresh_clone_loads_the_martin_moyce_data(tmp_path):
-    """``git clone`` of the repository into an empty folder (no ../shared beside it) reads the reference
+    """``git clone`` of the repository into an empty folder (no folder beside it) reads the reference
     data from the clone's own package (committed files only; no simulation)."""
     git = shutil.which("git")
     if git is None or not (ROOT / ".git").exists():
@@ -73,7 +74,7 @@ def test_fresh_clone_loads_the_martin_moyce_data(tmp_path):
     res = subprocess.run([git, "clone", "-q", "--no-hardlinks", str(ROOT), str(clone)], capture_output=True,
                          text=True, timeout=120)
     assert res.returncode == 0, res.stderr
-    assert not (clone.parent / "shared").exists()
+    assert not (clone.parent / _SH).exists()
     code = ("import taichi_mps.validation as v\n"
             "T, Z = v.read_martin_moyce()\n"
             "T2, P = v.read_buchner_p1()\n"
