@@ -1,4 +1,4 @@
-"""Command line: ``taichi-mps run CASE.yaml`` and ``taichi-mps validate CASE.yaml``.
+"""Command line: ``taichi-mps run CASE.yaml``, ``taichi-mps validate CASE.yaml``, ``taichi-mps frames RUN_DIR``.
 
 Exit codes: 0 done, 1 the run failed (diverged), 2 bad input (case, override, checkpoint), 130 interrupted.
 """
@@ -25,12 +25,27 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument("--no-progress", action="store_true", help="no progress bar")
     val = sub.add_parser("validate", parents=[common], help="check a case without running it")
     val.add_argument("--print", action="store_true", help="print the resolved case")
+    _add_frames_parser(sub)
     return p
+
+
+def _add_frames_parser(sub) -> None:
+    """``taichi-mps frames RUN_DIR``: re-render a finished run's frames from its VTU series."""
+    fr = sub.add_parser("frames", help="re-render the frames of a finished run from its VTU files")
+    fr.add_argument("run_dir", help="output folder of a run (with particles.vtu.series / cylinders.vtu.series)")
+    fr.add_argument("--color-by", default="pressure", choices=["pressure", "velocity", "number_density", "type"],
+                    help="field that colours the fluid (default pressure)")
+    fr.add_argument("-o", "--output", help="folder for the PNGs (default RUN_DIR/frames_<color-by>)")
+    fr.add_argument("--video", metavar="OUT.mp4", help="also join the frames into an mp4 (needs taichi-mps[video])")
+    fr.add_argument("--fps", type=float, default=25.0, help="video frame rate (default 25)")
 
 
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     args = _parser().parse_args(argv)
+    if args.command == "frames":
+        from .io.frames import main as frames_main
+        return frames_main(args)
     overrides = list(args.overrides)
     if args.arch:
         overrides.append(f"backend.arch={args.arch}")

@@ -123,6 +123,8 @@ class FramesConfig:
     enabled: bool = True
     size: tuple[int, int] = (960, 640)
     color_by: Literal["pressure", "velocity", "number_density", "type"] = "pressure"
+    view: Optional[tuple[float, float, float, float]] = _num(
+        None, doc="[x0, x1, y0, y1] world region shown [m]; null: the whole scene (tank, particles, cylinders)")
 
 
 @dataclass(frozen=True)
@@ -356,6 +358,13 @@ def _check_case(case: CaseConfig, errors: list[str]):
         errors.append(f"gravity: only 2D cases are supported for now (got {case.dim} components)")
     if l0 > 0.25 * min(W, H):
         errors.append(f"domain.particle_spacing: {l0} is too coarse for a {W} x {H} tank (need >= 4 particles across)")
+    view = case.output.frames.view
+    if view is not None:
+        x0, x1, y0, y1 = view
+        if not x1 > x0:
+            errors.append(f"output.frames.view: x1 = {x1} must be > x0 = {x0} (view is [x0, x1, y0, y1] in m)")
+        if not y1 > y0:
+            errors.append(f"output.frames.view: y1 = {y1} must be > y0 = {y0} (view is [x0, x1, y0, y1] in m)")
     if case.fluid is None and case.solids is None:
         errors.append("<case>: nothing to simulate: give a 'fluid' section, a 'solids' section, or both")
     m = case.mps

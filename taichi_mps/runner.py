@@ -199,26 +199,20 @@ class Runner:
         return extra
 
     def _make_renderer(self):
-        from .io.render import FrameRenderer
+        from .io.render import FrameRenderer, default_vrange
 
         case = self.case
         d = case.domain
         l0 = d.particle_spacing
         pad = (d.wall_layers + d.dummy_layers) * l0
-        box = (-pad, d.tank.width + pad, -pad, 1.3 * d.tank.height)   # room above the walls for run-up jets
+        tank = (-pad, d.tank.width + pad, -pad, d.tank.height)   # the view grows to hold splashes and jets
         fr = case.output.frames
         (self.out / "frames").mkdir(exist_ok=True)
         self.vrange = None
         if case.fluid is not None:
-            g = math.hypot(*case.gravity)
-            top = self.sim.fluid_top
-            if fr.color_by == "pressure":
-                self.vrange = (0.0, case.fluid.density * g * top)
-            elif fr.color_by == "velocity":
-                self.vrange = (0.0, math.sqrt(2.0 * g * top))
-            elif fr.color_by == "number_density":
-                self.vrange = (0.8, 1.05)
-        return FrameRenderer(fr.size, box, fr.color_by, particle_spacing=l0)
+            self.vrange = default_vrange(fr.color_by, case.fluid.density, math.hypot(*case.gravity),
+                                         self.sim.fluid_top)
+        return FrameRenderer(fr.size, fr.view, fr.color_by, base_box=tank, particle_spacing=l0)
 
     def write_output(self, index: int):
         sim = self.sim
@@ -246,7 +240,7 @@ class Runner:
             row.update({"dem_com_x": com[0], "dem_com_y": com[1],
                         "dem_kinetic_energy": sim.dem.kinetic_energy(), "dem_max_overlap": sim.dem.max_overlap()})
             s = sim.dem.state_numpy()
-            disks = np.stack([s["x"], s["y"], s["radius"]], 1)
+            disks = np.stack([s["x"], s["y"], s["radius"], s["angle"]], 1)
             for k in range(len(s["x"])):
                 self.cyl_csv.append({"id": k, "t": sim.t, "x": s["x"][k], "y": s["y"][k], "angle": s["angle"][k],
                                      "u": s["u"][k], "v": s["v"][k], "omega": s["omega"][k]})
@@ -263,10 +257,10 @@ class Runner:
                 cb = self.case.output.frames.color_by
                 vals = {"pressure": st["pressure"], "velocity": np.linalg.norm(st["vel"], axis=1),
                         "number_density": nd / sim.fluid.n0, "type": None}[cb]
-                self.renderer.render(path, st["pos"], st["type"], vals, disks=disks, vrange=self.vrange)
+                self.renderer.render(path, st["pos"], st["type"], vals, disks=disks, vrange=self.vrange, time=sim.t)
             else:
                 pos, types = self._solid_walls(sim.t)
-                self.renderer.render(path, pos, types, None, disks=disks)
+                self.renderer.render(path, pos, types, None, disks=disks, time=sim.t)
 
     def _solid_walls(self, t: float):
         """Tank and gate plates as wall/dummy dots, for frames of a scene without fluid particles."""

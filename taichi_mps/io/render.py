@@ -1,4 +1,14 @@
-"""PNG frames of the particles (and DEM disks), off-screen.
+"""PNG frames of the particles (and DEM disks), off-screen, annotated so that a person can read them.
+
+Each frame: the particles and cylinders (filled disks with a radius line at the body's angle), a
+colour bar with the field's name and units (or a legend when nothing is coloured by value), the
+time stamp ``t = 0.350 s`` and axis ticks in metres. The particles are rasterised by a backend;
+the annotations are drawn in numpy onto its pixel array (:mod:`taichi_mps.io.annotate`, one
+implementation for every backend) and the PNG is written by us, atomically.
+
+The view is ``box`` when given (``output.frames.view``), else it follows the whole scene: the
+``base_box`` (the tank) and every drawn particle and cylinder, with a margin; it only grows during
+a run, so a video does not jump back and forth.
 
 Primary path: Taichi GGUI with ``show_window=False`` (Vulkan; lavapipe renders it on a machine
 without a GPU). Fallback: the legacy ``ti.GUI(show_gui=False)`` software canvas. When neither
@@ -15,10 +25,12 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import math
 from typing import Optional, Sequence
 
 import numpy as np
 
+from . import annotate as ann
 from .output import atomic_path
 
 log = logging.getLogger("taichi_mps")
@@ -38,8 +50,26 @@ _VIRIDIS = np.array([
     [0x28, 0xAE, 0x80], [0x5E, 0xC9, 0x62], [0xAD, 0xDC, 0x30], [0xFD, 0xE7, 0x25],
 ], dtype=np.float64) / 255.0
 
+TEXT_COLOR = (0.12, 0.12, 0.12)
+
 COLOR_BY = ("pressure", "velocity", "number_density", "type")
+# colour-bar titles: (long, short)
+LABELS = {"pressure": ("pressure [Pa]", "p [Pa]"), "velocity": ("velocity [m/s]", "|u| [m/s]"),
+          "number_density": ("number density n/n0 [-]", "n/n0 [-]"), "type": ("type", "type")}
+VIEW_MARGIN = 0.04  # of the larger side of the scene, on every side of the automatic view
 BACKENDS = ("ggui", "gui", "none")
+
+
+def default_vrange(color_by: str, density: float, gravity: float, top: float) -> Optional[tuple[float, float]]:
+    """Colour range of a run: pressure 0..rho g H [Pa], velocity 0..sqrt(2 g H) [m/s] (H = ``top``, the top
+    of the initial fluid [m]), number density n/n0 0.8..1.05; None for 'type'."""
+    if color_by == "pressure":
+        return (0.0, density * gravity * top)
+    if color_by == "velocity":
+        return (0.0, math.sqrt(2.0 * gravity * top))
+    if color_by == "number_density":
+        return (0.8, 1.05)
+    return None
 
 
 def colormap(x: np.ndarray) -> np.ndarray:
@@ -101,17 +131,21 @@ def _quiet_taichi():
 class FrameRenderer:
     """Draws one PNG per call to :meth:`render`.
 
-    ``size`` is (width, height) in pixels; ``box`` = (xmin, xmax, ymin, ymax) is the world region
-    shown, scaled uniformly and centred (letterboxed) so the aspect ratio is kept; y is up.
-    ``color_by`` names what ``values`` holds (only used to decide whether the fluid is coloured by
-    value: 'type' draws it in one colour). ``particle_spacing`` (l0) sets the drawn particle
-    diameter; by default it is estimated once from the first frame. ``prefer`` is the first backend
-    to try: 'ggui' (then 'gui'), 'gui' (GGUI not tried) or 'none' (frames off).
+    ``size`` is (width, height) in pixels. ``box`` = (xmin, xmax, ymin, ymax) fixes the world region
+    shown [m]; ``None`` (default) lets the view follow the scene: ``base_box`` (e.g. the tank with its
+    walls) plus everything drawn, with a margin, growing only. The view is scaled uniformly and
+    centred (letterboxed) in the plot area, y up. ``color_by`` names what ``values`` holds ('type'
+    draws the fluid in one colour) and sets the colour-bar title. ``particle_spacing`` (l0) sets
+    the drawn particle diameter; by default it is estimated once from the first frame. ``prefer``
+    is the first backend to try: 'ggui' (then 'gui'), 'gui' (GGUI not tried) or 'none' (frames
+    off). ``annotate=False`` draws the particles alone over the whole frame (so do frames smaller
+    than 240 x 160 px).
     """
 
-    def __init__(self, size: Sequence[int] = (960, 640), box: Sequence[float] = (0.0, 1.0, 0.0, 1.0),
-                 color_by: str = "pressure", *, particle_spacing: Optional[float] = None,
-                 prefer: str = "ggui", name: str = "taichi-mps"):
+    def __init__(self, size: Sequence[int] = (960, 640), box: Optional[Sequence[float]] = None,
+                 color_by: str = "pressure", *, base_box: Optional[Sequence[float]] = None,
+                 particle_spacing: Optional[float] = None, prefer: str = "ggui", name: str = "taichi-mps",
+                 annotate: bool = True):
         if color_by not in COLOR_BY:
             raise ValueError(f"color_by: {color_by!r} is not one of {COLOR_BY}")
         if prefer not in BACKENDS:
@@ -119,24 +153,72 @@ class FrameRenderer:
         w, h = (int(v) for v in size)
         if w < 8 or h < 8:
             raise ValueError(f"size: {size} is too small")
-        xmin, xmax, ymin, ymax = (float(v) for v in box)
-        if not (xmax > xmin and ymax > ymin):
-            raise ValueError(f"box: empty region {box}")
         self.size = (w, h)
-        self.box = (xmin, xmax, ymin, ymax)
+        self.layout = ann.Layout.make(self.size, annotate)
+        self.fixed_view = box is not None
+        self.base_box = None if base_box is None else self._check_box(base_box, "base_box")
+        self.box = self._check_box(box, "box") if box is not None else (self.base_box or (0.0, 1.0, 0.0, 1.0))
+        self._auto_box: Optional[tuple[float, float, float, float]] = None
         self.color_by = color_by
         self.particle_spacing = particle_spacing
         self.name = name
         self.last_vrange: Optional[tuple[float, float]] = None
-        # world -> pixel: x_px = ox + s (x - xmin), y_px = oy + s (y - ymin)
-        self._scale = min(w / (xmax - xmin), h / (ymax - ymin))
-        self._ox = 0.5 * (w - self._scale * (xmax - xmin))
-        self._oy = 0.5 * (h - self._scale * (ymax - ymin))
+        self.last_image: Optional[np.ndarray] = None  # the last frame, (height, width, 3) uint8
+        self._set_box(self.box)
         self._gui = None
         self._prog = None
         self._fields: dict = {}
         self.backend = "none"
         self._start(prefer)
+
+    @staticmethod
+    def _check_box(box, what: str) -> tuple[float, float, float, float]:
+        xmin, xmax, ymin, ymax = (float(v) for v in box)
+        if not (xmax > xmin and ymax > ymin):
+            raise ValueError(f"{what}: empty region {tuple(box)} (expected [x0, x1, y0, y1] with x1 > x0, y1 > y0)")
+        return (xmin, xmax, ymin, ymax)
+
+    def _set_box(self, box) -> None:
+        """World -> pixel map for ``box``: x_px = ox + s (x - xmin), y_px = oy + s (y - ymin) (y up)."""
+        self.box = tuple(float(v) for v in box)
+        xmin, xmax, ymin, ymax = self.box
+        w, h = self.size
+        px0, py0, px1, py1 = self.layout.plot  # rows from the top
+        pw, ph = px1 - px0, py1 - py0
+        self._scale = min(pw / (xmax - xmin), ph / (ymax - ymin))
+        self._ox = px0 + 0.5 * (pw - self._scale * (xmax - xmin))
+        self._oy = (h - py1) + 0.5 * (ph - self._scale * (ymax - ymin))
+
+    def _follow(self, pos: np.ndarray, disks: Optional[np.ndarray]) -> None:
+        """Grow the automatic view to hold ``base_box``, the drawn particles and the disks."""
+        half = 0.5 * (self.particle_spacing or 0.0)
+        lo, hi = [], []
+        if self.base_box is not None:
+            b = self.base_box
+            lo.append((b[0], b[2]))
+            hi.append((b[1], b[3]))
+        if len(pos):
+            finite = pos[np.isfinite(pos).all(axis=1)]
+            if len(finite):
+                lo.append(finite.min(axis=0) - half)
+                hi.append(finite.max(axis=0) + half)
+        if disks is not None and len(disks):
+            d = disks[np.isfinite(disks[:, :3]).all(axis=1)]
+            if len(d):
+                lo.append((d[:, :2] - d[:, 2:3]).min(axis=0))
+                hi.append((d[:, :2] + d[:, 2:3]).max(axis=0))
+        if not lo:
+            return
+        lo, hi = np.min(np.array(lo, dtype=np.float64), axis=0), np.max(np.array(hi, dtype=np.float64), axis=0)
+        cur = self._auto_box
+        if cur is not None and lo[0] >= cur[0] and hi[0] <= cur[1] and lo[1] >= cur[2] and hi[1] <= cur[3]:
+            return
+        if cur is not None:
+            lo = np.minimum(lo, (cur[0], cur[2]))
+            hi = np.maximum(hi, (cur[1], cur[3]))
+        m = VIEW_MARGIN * max(float(hi[0] - lo[0]), float(hi[1] - lo[1]), 1e-9)
+        self._auto_box = (lo[0] - m, hi[0] + m, lo[1] - m, hi[1] + m)
+        self._set_box(self._auto_box)
 
     # ------------------------------------------------------------------------------------------
     # Backends
@@ -261,41 +343,50 @@ class FrameRenderer:
         types = np.asarray(types).reshape(-1)
         if len(types) != len(pos):
             raise ValueError(f"types: expected {len(pos)} values, got {len(types)}")
+        d = np.zeros((0, 4))
+        if disks is not None:
+            d = np.asarray(disks, dtype=np.float64)
+            if d.ndim == 1 and d.size in (3, 4):
+                d = d.reshape(1, -1)
+            if d.ndim != 2 or d.shape[1] not in (3, 4):
+                raise ValueError(f"disks: expected shape (m, 3) [x, y, r] or (m, 4) [x, y, r, angle], got {d.shape}")
+            if d.shape[1] == 3:
+                d = np.concatenate([d, np.full((len(d), 1), np.nan)], axis=1)  # no angle: no radius line
         col = self._colors(types, values, vrange)
         # draw order: dummies, walls, fluid (on top); ghosts and unknown types are skipped
         order = np.concatenate([np.flatnonzero(types == t) for t in (DUMMY, WALL, FLUID)])
         if self.particle_spacing is None:
             self.particle_spacing = self._estimate_spacing(pos[order]) if len(order) else None
+        if not self.fixed_view:
+            self._follow(pos[order], d)
         l0 = self.particle_spacing or 0.0
         radius_px = max(0.5 * l0 * self._scale, 1.0)
-        dpx = np.zeros((0, 3))
-        if disks is not None:
-            d = np.asarray(disks, dtype=np.float64).reshape(-1, 3)
-            dpx = np.concatenate([self.to_pixels(d[:, :2]), (d[:, 2:3] * self._scale)], axis=1)
-        return self.to_pixels(pos[order]), col[order], radius_px, dpx, len(pos)
+        dpx = np.concatenate([self.to_pixels(d[:, :2]), d[:, 2:3] * self._scale, d[:, 3:4]], axis=1)
+        present = {t: bool((types == t).any()) for t in (FLUID, WALL, DUMMY)}
+        return self.to_pixels(pos[order]), col[order], radius_px, dpx, len(pos), present
 
     # ------------------------------------------------------------------------------------------
     # Drawing
     # ------------------------------------------------------------------------------------------
-    def render(self, path, positions, types, values=None, disks=None, vrange=None) -> bool:
+    def render(self, path, positions, types, values=None, disks=None, vrange=None, time=None) -> bool:
         """Write a PNG of the particles to ``path`` (atomically); returns False when frames are off.
 
-        positions (n, 2) world coordinates; types (n,) ints (0 fluid, 1 wall, 2 dummy, 3 ghost: not
+        positions (n, 2) world coordinates [m]; types (n,) ints (0 fluid, 1 wall, 2 dummy, 3 ghost: not
         drawn); values (n,) (or (n, 2): magnitude) colour the fluid, over ``vrange`` = (lo, hi) or
-        the fluid's own min..max; disks (m, 3) rows [x, y, r] drawn as filled circles.
+        the fluid's own min..max; disks (m, 3) rows [x, y, r] or (m, 4) rows [x, y, r, angle] (rad)
+        drawn as filled circles, with a radius line at the angle; ``time`` [s] is printed.
         Bad input shapes raise ValueError; a rendering failure switches to the fallback (one warning).
         """
         if self.backend == "none":
             return False
-        pts, col, radius_px, dpx, n_all = self._prepare(positions, types, values, disks, vrange)
+        pts, col, radius_px, dpx, n_all, present = self._prepare(positions, types, values, disks, vrange)
         while self.backend != "none":
             try:
-                with atomic_path(path, suffix=".png") as tmp:
-                    if self.backend == "ggui":
-                        self._render_ggui(str(tmp), pts, col, radius_px, dpx, n_all)
-                    else:
-                        self._render_gui(str(tmp), pts, col, radius_px, dpx)
-                return True
+                if self.backend == "ggui":
+                    img = self._render_ggui(pts, col, radius_px, dpx, n_all)
+                else:
+                    img = self._render_gui(pts, col, radius_px, dpx)
+                break
             except Exception as exc:
                 failed = self.backend
                 self.close()
@@ -311,9 +402,61 @@ class FrameRenderer:
                 else:
                     log.warning("frames: ti.GUI failed (%s); frames are disabled", _first_line(exc))
                 self.backend = "none"
-        return False
+                return False
+        self.compose(img, dpx, time, present)
+        self.last_image = img
+        data = ann.png_bytes(img)
+        try:
+            with atomic_path(path, suffix=".png") as tmp:
+                with open(tmp, "wb") as f:
+                    f.write(data)
+        except OSError as exc:  # a full disk or a removed folder: this frame is lost, the run goes on
+            log.warning("frames: cannot write %s (%s)", path, _first_line(exc))
+            return False
+        return True
 
-    def _render_ggui(self, path: str, pts, col, radius_px, dpx, n_all: int) -> None:
+    def view_rect(self) -> tuple[int, int, int, int]:
+        """Pixels (x0, y0, x1, y1; rows from the top) of the world view in the frame."""
+        xmin, xmax, ymin, ymax = self.box
+        w, h = self.size
+        x0 = int(round(self._ox))
+        x1 = int(round(self._ox + self._scale * (xmax - xmin)))
+        y1 = int(round(h - self._oy))
+        y0 = int(round(h - self._oy - self._scale * (ymax - ymin)))
+        return x0, y0, x1, y1
+
+    def compose(self, img: np.ndarray, dpx: np.ndarray, time: Optional[float], present: dict) -> None:
+        """Everything drawn in numpy over the backend's particle image (same on every backend): blank
+        outside the view, radius lines on the disks, then axes, time stamp and colour bar or legend."""
+        bg = ann._u8(BACKGROUND)
+        x0, y0, x1, y1 = self.view_rect()
+        h, w = img.shape[:2]
+        if self.layout.annotate or self.fixed_view:
+            img[:max(y0, 0)] = bg
+            img[max(y1, 0):] = bg
+            img[:, :max(x0, 0)] = bg
+            img[:, max(x1, 0):] = bg
+        if len(dpx):
+            ann.draw_radius_lines(img, dpx[:, :2], dpx[:, 2], dpx[:, 3], DISK_EDGE_COLOR)
+        if not self.layout.annotate:
+            return
+        s = self.layout.scale
+        ann.draw_axes(img, self.layout, (x0, y0, x1, y1), self.box, TEXT_COLOR)
+        time_end = 0
+        if time is not None:
+            cx = (self.layout.plot[0] + self.layout.plot[2]) // 2
+            time_end = ann.draw_text(img, f"t = {float(time):.3f} s", cx, 3 * s, (0, 0, 0), s, anchor="center")[2]
+        if self.last_vrange is not None:
+            long, short = LABELS[self.color_by]
+            ann.draw_colorbar(img, self.layout, x1, (y0, y1), self.last_vrange, colormap, long, short, time_end, TEXT_COLOR)
+        else:
+            entries = [(c, n) for c, n, t in ((FLUID_COLOR, "fluid", FLUID), (WALL_COLOR, "wall", WALL),
+                                              (DUMMY_COLOR, "dummy", DUMMY)) if present.get(t)]
+            if len(dpx):
+                entries.append((DISK_COLOR, "cylinder"))
+            ann.draw_legend(img, self.layout, x1, y0, entries, TEXT_COLOR)
+
+    def _render_ggui(self, pts, col, radius_px, dpx, n_all: int) -> np.ndarray:
         import taichi as ti
         from taichi.lang import impl
 
@@ -362,9 +505,10 @@ class FrameRenderer:
                 dr.from_numpy(r)
                 dc.from_numpy(c)
                 canvas.circles(dp, radius=0.0, per_vertex_color=dc, per_vertex_radius=dr)
-            window.save_image(path)
+            buf = window.get_image_buffer_as_numpy()  # (w, h, 4) float in [0, 1], y up
+        return _to_rgb8(buf)
 
-    def _render_gui(self, path: str, pts, col, radius_px, dpx) -> None:
+    def _render_gui(self, pts, col, radius_px, dpx) -> np.ndarray:
         gui = self._gui
         w, h = self.size
         if len(pts):
@@ -375,7 +519,15 @@ class FrameRenderer:
             edge = max(1.0, 0.08 * float(np.median(dpx[:, 2])))
             gui.circles(norm, radius=dpx[:, 2] + edge, color=_rgb_hex(DISK_EDGE_COLOR))
             gui.circles(norm, radius=dpx[:, 2], color=_rgb_hex(DISK_COLOR))
-        gui.show(path)  # writes the file and clears the canvas
+        img = _to_rgb8(gui.get_image())  # (w, h, 4) float in [0, 1], y up
+        gui.clear()
+        return img
+
+
+def _to_rgb8(buf: np.ndarray) -> np.ndarray:
+    """A (width, height, >=3) float image with y up -> (height, width, 3) uint8, top row first."""
+    a = np.asarray(buf)[:, ::-1, :3].transpose(1, 0, 2)
+    return np.clip(np.rint(a * 255.0), 0, 255).astype(np.uint8)
 
 
 def _rgb_u32(col: np.ndarray) -> np.ndarray:
@@ -387,4 +539,4 @@ def _rgb_hex(rgb: Sequence[float]) -> int:
     return int(_rgb_u32(np.array([rgb], dtype=np.float64))[0])
 
 
-__all__ = ["FrameRenderer", "colormap", "release_ggui", "FLUID", "WALL", "DUMMY", "GHOST"]
+__all__ = ["FrameRenderer", "colormap", "default_vrange", "release_ggui", "LABELS", "FLUID", "WALL", "DUMMY", "GHOST"]
