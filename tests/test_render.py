@@ -184,10 +184,10 @@ def test_ggui_failing_at_render_time_switches_once(tmp_path, monkeypatch, caplog
     if r.backend != "ggui":
         pytest.skip("GGUI cannot start here")
 
-    def broken(path):
+    def broken(*args):
         raise RuntimeError("device lost")
 
-    monkeypatch.setattr(render._SHARED["window"], "save_image", broken)
+    monkeypatch.setattr(render._SHARED["window"], "get_image_buffer_as_numpy", broken)
     pos, types, values, disks, _ = scene()
     with caplog.at_level(logging.WARNING, logger="taichi_mps"):
         assert r.render(tmp_path / "a.png", pos, types, values, disks, vrange=(0, 1))
@@ -257,3 +257,173 @@ def test_no_vulkan_driver_subprocess(tmp_path):
     assert line == "BACKEND gui True"
     assert sum("taichi_mps" in ln or "frames:" in ln for ln in res.stderr.splitlines()) == 1
     assert read_png(out).shape == (80, 120, 3)
+
+
+# ---------------------------------------------------------------------------------------------
+# Annotated frames: colour bar, time stamp, axes, disks with a radius line, the view
+# ---------------------------------------------------------------------------------------------
+TANK = (-0.02, 0.62, -0.02, 0.35)
+BG = np.array([255, 255, 255])
+
+
+def tank_scene(splash=None):
+    """A 0.6 x 0.35 m tank: walls at x = -0.01 and 0.61, a fluid block 0.2 x 0.1 m whose value is its
+    hydrostatic pressure (0 .. 981 Pa), optionally one fluid particle at ``splash``."""
+    l0 = 0.005
+    g = np.arange(l0 / 2, 0.35, l0)
+    fx, fy = np.meshgrid(g[g < 0.2], g[g < 0.1])
+    fluid = np.stack([fx.ravel(), fy.ravel()], 1)
+    if splash is not None:
+        fluid = np.concatenate([fluid, [splash]])
+    wall = np.concatenate([np.stack([np.full(len(g), x), g], 1) for x in (-0.01, 0.61)])
+    pos = np.concatenate([fluid, wall])
+    types = np.concatenate([np.zeros(len(fluid), int), np.ones(len(wall), int)])
+    values = np.where(types == 0, 1000 * 9.81 * (0.1 - pos[:, 1]), 0.0)
+    return pos, types, values, l0
+
+
+def near(img, row, col, rgb, tol=14, r=1):
+    """Whether some pixel within ``r`` of (row, col) has colour ``rgb``."""
+    patch = img[max(row - r, 0):row + r + 1, max(col - r, 0):col + r + 1].astype(int)
+    return bool((np.abs(patch - np.asarray(rgb)).max(axis=2) <= tol).any())
+
+
+def disk_pixel(r: FrameRenderer, img, x, y):
+    (px, py), = r.to_pixels(np.array([[x, y]]))
+    return img.shape[0] - 1 - int(np.floor(py)), int(np.floor(px))
+
+
+@pytest.mark.parametrize("prefer", ["ggui", "gui"])
+def test_annotated_frame(tmp_path, prefer):
+    r = FrameRenderer((960, 640), None, "pressure", base_box=TANK, particle_spacing=0.005, prefer=prefer)
+    if r.backend != prefer:
+        pytest.skip(f"{prefer} cannot start here (backend {r.backend})")
+    pos, types, values, _ = tank_scene()
+    disks = np.array([[0.4, 0.1, 0.03, 0.0]])  # angle 0: radius line towards +x
+    assert r.render(tmp_path / "a.png", pos, types, values, disks, vrange=(0.0, 1000.0), time=0.35)
+    img = read_png(tmp_path / "a.png")
+    assert img.shape == (640, 960, 3)
+    s = r.layout.scale
+    assert r.layout.annotate and s == 2
+    x0, y0, x1, y1 = r.view_rect()
+    # the view holds the tank: its corners are inside the view rectangle, with a margin
+    (cx0, cy0), (cx1, cy1) = r.to_pixels(np.array([[TANK[0], TANK[2]], [TANK[1], TANK[3]]]))
+    assert x0 < cx0 < cx1 < x1 and img.shape[0] - y1 < cy0 < cy1 < img.shape[0] - y0
+
+    # colour bar right of the view: many distinct colours, high values at the top
+    bar = img[y0 + 2 * s + 2:y1 - 2, x1 + 8 * s + 2:x1 + 18 * s - 2]
+    assert len(np.unique(bar.reshape(-1, 3), axis=0)) >= 50
+    assert np.abs(bar[0, 2].astype(int) - _u8(_VIRIDIS[-1])).max() <= 12
+    assert np.abs(bar[-1, 2].astype(int) - _u8(_VIRIDIS[0])).max() <= 12
+    # its labels (0 ... 1000) and the title "pressure [Pa]" are drawn: dark pixels right of the bar
+    labels = img[y0:y1, x1 + 18 * s:]
+    assert (labels.max(axis=2) < 100).sum() > 100
+    title = img[:14 * s, x1:]
+    assert (title.max(axis=2) < 100).sum() > 100
+
+    # axes: tick labels below and left of the view
+    assert (img[y1 + 2:y1 + 18 * s].max(axis=2) < 100).sum() > 200
+    assert (img[y0:y1, :x0 - 2].max(axis=2) < 100).sum() > 200
+
+    # the disk is filled, and its radius line points along +x
+    row, col = disk_pixel(r, img, 0.4, 0.1)
+    assert near(img, *disk_pixel(r, img, 0.4 - 0.015, 0.1), _u8(DISK_COLOR), r=0)
+    assert near(img, *disk_pixel(r, img, 0.4, 0.1 + 0.015), _u8(DISK_COLOR), r=0)
+    assert near(img, *disk_pixel(r, img, 0.4 + 0.015, 0.1), _u8(render.DISK_EDGE_COLOR))
+
+    # the time stamp: another time changes the pixels of the text at the top, and nothing else
+    assert r.render(tmp_path / "b.png", pos, types, values, disks, vrange=(0.0, 1000.0), time=0.7)
+    other = read_png(tmp_path / "b.png")
+    rows, cols = np.nonzero((other != img).any(axis=2))
+    assert len(rows) > 20
+    assert rows.max() < 14 * s and abs(cols.mean() - (r.layout.plot[0] + r.layout.plot[2]) / 2) < 80
+    text = img[3 * s:11 * s, (x0 + x1) // 2 - 80:(x0 + x1) // 2 + 80]
+    assert (text.max(axis=2) < 100).sum() > 100
+
+    # angle pi/2: the radius line points up, the +x side is filled
+    assert r.render(tmp_path / "c.png", pos, types, values, np.array([[0.4, 0.1, 0.03, np.pi / 2]]),
+                    vrange=(0.0, 1000.0), time=0.7)
+    img = read_png(tmp_path / "c.png")
+    assert near(img, *disk_pixel(r, img, 0.4, 0.1 + 0.015), _u8(render.DISK_EDGE_COLOR))
+    assert near(img, *disk_pixel(r, img, 0.4 + 0.015, 0.1), _u8(DISK_COLOR), r=0)
+
+
+def test_view_follows_the_scene_and_only_grows(tmp_path):
+    r = FrameRenderer((960, 640), None, "velocity", base_box=TANK, particle_spacing=0.005, prefer="gui")
+    pos, types, values, _ = tank_scene()
+    assert r.render(tmp_path / "a.png", pos, types, values, time=0.0)
+    first = r.box
+    assert first[0] < TANK[0] and first[1] > TANK[1] and first[2] < TANK[2] and first[3] > TANK[3]
+    assert first[3] < 0.4  # nothing above the tank yet: the view is the tank and a margin
+    pos, types, values, _ = tank_scene(splash=(0.5, 0.9))  # a drop thrown far above the walls
+    assert r.render(tmp_path / "b.png", pos, types, values, time=0.1)
+    assert r.box[3] > 0.9 + 0.0025 and r.box[0] <= first[0]
+    img = read_png(tmp_path / "b.png")
+    (px, py), = r.to_pixels(np.array([[0.5, 0.9]]))
+    assert np.abs(img[img.shape[0] - 1 - int(py), int(px)].astype(int) - BG).max() > 40  # the drop is drawn
+    grown = r.box
+    pos, types, values, _ = tank_scene()
+    assert r.render(tmp_path / "c.png", pos, types, values, time=0.2)
+    assert r.box == grown  # the drop has gone: the view stays (a video does not jump)
+
+
+def test_fixed_view_hides_what_lies_outside(tmp_path):
+    r = FrameRenderer((400, 200), (0.0, 0.3, 0.0, 0.2), "pressure", particle_spacing=0.01, prefer="gui",
+                      annotate=False)
+    pos = np.array([[0.15, 0.1], [0.33, 0.1]])  # the second lies right of the view, inside the image
+    assert r.render(tmp_path / "v.png", pos, np.array([0, 0]), np.array([1.0, 1.0]), vrange=(0, 1))
+    img = read_png(tmp_path / "v.png").astype(int)
+    assert r.view_rect() == (50, 0, 350, 200)
+    assert np.abs(img[99, 200] - _u8(_VIRIDIS[-1])).max() <= 12  # inside: drawn
+    assert np.abs(img[:, 351:] - 255).max() == 0 and np.abs(img[:, :49] - 255).max() == 0
+
+
+def test_type_frame_has_a_legend_and_no_colour_bar(tmp_path):
+    r = FrameRenderer((960, 640), None, "type", base_box=TANK, particle_spacing=0.005, prefer="gui")
+    pos, types, values, _ = tank_scene()
+    assert r.render(tmp_path / "t.png", pos, types, values, np.array([[0.4, 0.1, 0.03]]), time=0.0)
+    assert r.last_vrange is None
+    img = read_png(tmp_path / "t.png").astype(int)
+    x0, y0, x1, y1 = r.view_rect()
+    s = r.layout.scale
+    swatch = lambda k: img[max(y0, r.layout.plot[1] + 2 * s) + 12 * s * k + 4 * s, x1 + 12 * s]  # noqa: E731
+    assert np.abs(swatch(0) - _u8(FLUID_COLOR)).max() <= 2
+    assert np.abs(swatch(1) - _u8(WALL_COLOR)).max() <= 2
+    assert np.abs(swatch(2) - _u8(DISK_COLOR)).max() <= 2  # no dummies in this scene: cylinders next
+    # a disk given as [x, y, r] has no angle and no radius line: filled on both sides
+    assert near(img, *disk_pixel(r, img, 0.4 + 0.015, 0.1), _u8(DISK_COLOR), r=0)
+    assert near(img, *disk_pixel(r, img, 0.4 - 0.015, 0.1), _u8(DISK_COLOR), r=0)
+
+
+def test_disk_shapes_are_checked():
+    r = FrameRenderer((64, 64), prefer="gui")
+    with pytest.raises(ValueError, match=r"disks: expected shape \(m, 3\)"):
+        r.render("/nonexistent/x.png", np.zeros((1, 2)), np.zeros(1, int), disks=np.zeros((2, 5)))
+
+
+def test_font_and_png_helpers():
+    from taichi_mps.io import annotate as ann
+
+    glyphs = {ch: ann.text_mask(ch).tobytes() for ch in ann._GLYPHS}
+    assert len(set(glyphs.values())) == len(glyphs)  # every glyph is different
+    assert ann.text_mask("t = 0.350 s", 2).shape == (16, ann.text_width("t = 0.350 s", 2))
+    assert (ann.text_mask("~") == ann.text_mask("?")).all()  # unknown characters show as '?'
+    ticks, dec = ann.nice_ticks(0.0, 2864.0, 8)
+    assert ticks.tolist() == [0, 500, 1000, 1500, 2000, 2500] and dec == 0
+    ticks, dec = ann.nice_ticks(0.8, 1.05, 6)
+    assert [ann.tick_label(v, dec) for v in ticks] == ["0.80", "0.85", "0.90", "0.95", "1.00", "1.05"]
+    assert ann.tick_label(-1e-17, 2) == "0"
+    img = np.random.default_rng(1).integers(0, 256, (37, 53, 3), dtype=np.uint8)
+    path = ann.png_bytes(img)
+    import tempfile
+    with tempfile.NamedTemporaryFile(suffix=".png") as f:
+        f.write(path)
+        f.flush()
+        assert np.array_equal(read_png(f.name), img)
+
+
+def test_default_vrange():
+    assert render.default_vrange("pressure", 1000.0, 9.81, 0.3) == pytest.approx((0.0, 2943.0))
+    assert render.default_vrange("velocity", 1000.0, 9.81, 0.3) == pytest.approx((0.0, np.sqrt(2 * 9.81 * 0.3)))
+    assert render.default_vrange("number_density", 1000.0, 9.81, 0.3) == (0.8, 1.05)
+    assert render.default_vrange("type", 1000.0, 9.81, 0.3) is None

@@ -245,7 +245,7 @@ def draw_radius_lines(img, centres_px, radii_px, angles, color, min_radius: floa
             img[rr[ok], cc[ok]] = col
 
 
-def png_bytes(img: np.ndarray, level: int = 6) -> bytes:
+def png_bytes(img: np.ndarray, level: int = 3) -> bytes:
     """PNG file content of an (height, width, 3) uint8 image (8-bit RGB, "Up" filter on every row)."""
     img = np.ascontiguousarray(img, dtype=np.uint8)
     h, w = img.shape[:2]
