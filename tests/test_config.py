@@ -95,6 +95,11 @@ BAD = {
     "mapping for list": ({"fluid.blocks": {"x": [0, 1]}}, [("fluid.blocks", "expected a list")], 1),
     "gravity 3 values": ({"gravity": [0.0, -9.81, 0.0]}, [("gravity", "expected a list of 2 values")], 1),
     "size 1 value": ({"output.frames.size": [960]}, [("output.frames.size", "expected a list of 2 values")], 1),
+    "view 3 values": ({"output.frames.view": [0, 1, 0]}, [("output.frames.view", "expected a list of 4 values")], 1),
+    "view x1 <= x0": ({"output.frames.view": [0.5, 0.1, 0.0, 0.3]},
+                      [("output.frames.view", "x1 = 0.1 must be > x0 = 0.5")], 1),
+    "view y1 <= y0": ({"output.frames.view": [0.0, 0.5, 0.3, 0.3]},
+                      [("output.frames.view", "y1 = 0.3 must be > y0 = 0.3")], 1),
     "block 3 values": ({"fluid.blocks[0].x": [0.0, 0.02, 0.05]}, [("fluid.blocks[0].x", "list of 2 values")], 1),
     "nan": ({"time.end": float("nan")}, [("time.end", "finite")], 1),
     # out of range
@@ -296,6 +301,8 @@ def test_overrides_applied_to_case():
     assert case.mps.pressure_solver.method == "direct"
     assert case.time.end == 0.5 and case.gravity == (0.0, -1.62)
     assert case.output.frames.size == (320, 200)
+    assert case.output.frames.view is None  # default: the view follows the scene
+    assert case_from_dict(BASE, ["output.frames.view=[-0.01, 0.3, 0, 0.2]"]).output.frames.view == (-0.01, 0.3, 0.0, 0.2)
     dem = case_from_dict(BASE, ["fluid=null", "solids.cylinders=[{center: [0.15, 0.02], diameter: 0.02}]"])
     assert dem.fluid is None and dem.solids.cylinders[0].center == (0.15, 0.02)
     # a list index into a list the case gives
@@ -352,7 +359,8 @@ def test_digest_stable_and_only_physics():
     assert case_from_dict(BASE, ["mps.scheme=cmps-hs", "time.courant=0.2"]).digest() == d0
     # output settings, the name and time.end may change between a run and its restart
     for o in ["output.dir=elsewhere", "output.interval=0.001", "output.vtu=false", "output.frames.enabled=false",
-              "output.frames.size=[10, 10]", "output.checkpoint_every=0", "output.progress=false",
+              "output.frames.size=[10, 10]", "output.frames.view=[0, 1, 0, 0.5]", "output.checkpoint_every=0",
+              "output.progress=false",
               "name=other", "time.end=10.0"]:
         assert case_from_dict(BASE, [o]).digest() == d0, o
     # physics changes it
