@@ -9,7 +9,7 @@ Output folder layout::
     particles.vtu.series   ParaView index of vtu/particles_NNNNNN.vtu
     cylinders.vtu.series   (solids) ParaView index of vtu/cylinders_NNNNNN.vtu, radius as point data
     cylinders.csv          (solids) id, t, x, y, angle, u, v, omega per output time
-    frames/frame_NNNNNN.png
+    frames/frame_NNNNNN.png   annotated (colour bar, time, axes in m); taichi-mps frames re-renders them
     checkpoints/checkpoint_stepNNNNNNNNN.npz   every output.checkpoint_every outputs, at the end and on Ctrl-C
 """
 from __future__ import annotations
