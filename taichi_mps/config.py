@@ -25,7 +25,14 @@ class ConfigError(Exception):
 
     def __init__(self, errors: list[str]):
         self.errors = list(errors)
-        super().__init__("invalid case:\n" + "\n".join(f"  - {e}" for e in self.errors))
+        shown = self.errors[:MAX_REPORTED]
+        more = len(self.errors) - len(shown)
+        tail = [f"  ... and {more} more problem{'s' if more > 1 else ''}"] if more > 0 else []
+        super().__init__("invalid case:\n" + "\n".join([f"  - {e}" for e in shown] + tail))
+
+
+MAX_REPORTED = 50        # problems printed (all are kept in ConfigError.errors)
+MAX_UNKNOWN_KEYS = 10    # unknown keys reported per mapping
 
 
 def _num(default=dataclasses.MISSING, *, gt=None, ge=None, lt=None, le=None, doc=""):
@@ -322,11 +329,13 @@ def _build_dataclass(cls, value, path: str, errors: list[str]):
         return None
     hints = typing.get_type_hints(cls)
     fields = {f.name: f for f in dataclasses.fields(cls)}
-    for key in value:
-        if key not in fields:
-            close = difflib.get_close_matches(str(key), list(fields), n=1, cutoff=0.5)
-            hint = f" (did you mean {close[0]!r}?)" if close else f" (valid keys: {', '.join(fields)})"
-            errors.append(f"{path + '.' if path else ''}{key}: unknown key{hint}")
+    unknown = [key for key in value if key not in fields]
+    for key in unknown[:MAX_UNKNOWN_KEYS]:
+        close = difflib.get_close_matches(str(key), list(fields), n=1, cutoff=0.5)
+        hint = f" (did you mean {close[0]!r}?)" if close else f" (valid keys: {', '.join(fields)})"
+        errors.append(f"{path + '.' if path else ''}{key}: unknown key{hint}")
+    if len(unknown) > MAX_UNKNOWN_KEYS:
+        errors.append(f"{where}: {len(unknown) - MAX_UNKNOWN_KEYS:,} more unknown keys (not listed)")
     kwargs = {}
     for name, f in fields.items():
         sub = f"{path}.{name}" if path else name
@@ -432,6 +441,8 @@ def _check_case(case: CaseConfig, errors: list[str]):
     if case.fluid is not None and case.solids is not None:
         errors.append("solids: a case with both fluid and solids needs a solid-liquid interaction model, "
                       "which this version does not have yet; run the fluid or the solids alone")
+    from .limits import check_limits
+    check_limits(case, errors)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -449,36 +460,92 @@ def parse_override(text: str) -> tuple[list, Any]:
         parts.append(int(token) if token.isascii() and token.isdigit() else token)
     if not parts:
         raise ConfigError([f"--set {text!r}: empty key"])
+    from .safeyaml import YamlLimitError, safe_load
     try:
-        value = yaml.safe_load(raw)
+        value = safe_load(raw)
+    except YamlLimitError as exc:
+        raise ConfigError([f"--set {key}: {e}" for e in exc.errors]) from None
     except yaml.YAMLError as exc:
         raise ConfigError([f"--set {key}: cannot parse value {raw!r}: {exc}"])
     return parts, value
 
 
 def apply_override(data: dict, parts: list, value, text: str):
+    for i, p in enumerate(parts):
+        if isinstance(p, int) and dataclasses.is_dataclass(_schema_type(parts[:i])):
+            names = ", ".join(f.name for f in dataclasses.fields(_schema_type(parts[:i])))
+            raise ConfigError([f"--set {text}: {_key_path(parts[:i])} is a mapping, not a list: use "
+                               f"{_key_path(parts[:i])}.KEY=VALUE (keys: {names})"])
     node = data
     for i, p in enumerate(parts[:-1]):
         nxt = parts[i + 1]
         if isinstance(node, list):
-            if not isinstance(p, int) or p >= len(node):
-                raise ConfigError([f"--set {text}: index {p} out of range"])
+            _check_index(node, p, parts[:i], text)
             node = node[p]
             continue
         if not isinstance(node, dict):
             raise ConfigError([f"--set {text}: {'.'.join(map(str, parts[:i]))} is not a mapping"])
+        _check_key(node, p, parts[:i], text)
         if p not in node or node[p] is None:
             node[p] = [] if isinstance(nxt, int) else {}
         node = node[p]
     last = parts[-1]
     if isinstance(node, list):
-        if not isinstance(last, int) or last >= len(node):
-            raise ConfigError([f"--set {text}: index {last} out of range"])
+        _check_index(node, last, parts[:-1], text)
         node[last] = value
     elif isinstance(node, dict):
+        _check_key(node, last, parts[:-1], text)
         node[last] = value
     else:
         raise ConfigError([f"--set {text}: cannot set a key inside a {type(node).__name__}"])
+
+
+def _key_path(parts) -> str:
+    out = ""
+    for p in parts:
+        out += f"[{p}]" if isinstance(p, int) else (f".{p}" if out else str(p))
+    return out or "<case>"
+
+
+def _check_index(node: list, p, parts, text):
+    if not isinstance(p, int):
+        raise ConfigError([f"--set {text}: {_key_path(parts)} is a list: index it with [N], not .{p}"])
+    if p >= len(node):
+        raise ConfigError([f"--set {text}: index {p} out of range ({_key_path(parts)} has {len(node)} items)"])
+
+
+def _schema_type(parts):
+    """The declared type at a key path (None when the path leaves the schema)."""
+    tp = CaseConfig
+    for p in parts:
+        while typing.get_origin(tp) is Union:
+            opts = [a for a in typing.get_args(tp) if a is not type(None)]
+            if len(opts) != 1:
+                return None
+            tp = opts[0]
+        if dataclasses.is_dataclass(tp) and isinstance(p, str):
+            hints = typing.get_type_hints(tp)
+            if p not in hints:
+                return None
+            tp = hints[p]
+        elif typing.get_origin(tp) in (list, tuple) and isinstance(p, int):
+            args = typing.get_args(tp)
+            tp = args[0] if typing.get_origin(tp) is list else (args[p] if p < len(args) else None)
+        else:
+            return None
+    while typing.get_origin(tp) is Union:
+        opts = [a for a in typing.get_args(tp) if a is not type(None)]
+        if len(opts) != 1:
+            return None
+        tp = opts[0]
+    return tp
+
+
+def _check_key(node: dict, p, parts, text):
+    if isinstance(p, int):
+        keys = ", ".join(map(str, node)) if node else "none given yet"
+        raise ConfigError([f"--set {text}: {_key_path(parts)} is a mapping, not a list: use "
+                           f"{_key_path(parts)}.KEY=VALUE (keys: {keys})"])
 
 
 def _plain_copy(obj):
@@ -515,11 +582,17 @@ def case_from_dict(data: Any, overrides: list[str] = ()) -> CaseConfig:
 
 
 def load_case(path: str | Path, overrides: list[str] = ()) -> CaseConfig:
+    from .safeyaml import YamlLimitError, read_limited, safe_load
+
     path = Path(path)
-    if not path.is_file():
+    if not path.exists():   # pipes and /dev/stdin are not regular files, but readable
         raise ConfigError([f"<case>: case file not found: {path}"])
+    if path.is_dir():
+        raise ConfigError([f"<case>: {path} is a folder, not a case file"])
     try:
-        data = yaml.safe_load(path.read_text())
+        data = safe_load(read_limited(path).decode("utf-8"))
+    except YamlLimitError as exc:
+        raise ConfigError(exc.errors) from None
     except yaml.YAMLError as exc:
         raise ConfigError([f"<case>: {path} is not valid YAML: {exc}"])
     except (OSError, UnicodeDecodeError) as exc:
