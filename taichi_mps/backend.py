@@ -5,7 +5,15 @@ import os
 
 os.environ.setdefault("TI_SKIP_VERSION_CHECK", "ON")  # the version check tries the network
 
+import signal as _signal  # noqa: E402
+
+_sigint = _signal.getsignal(_signal.SIGINT)
 import taichi as ti  # noqa: E402
+
+from . import interrupt as _interrupt  # noqa: E402
+
+_interrupt.restore_after(_sigint)   # Ctrl-C keeps working after Taichi's import
+_interrupt.check()                  # and one that arrived during it is not lost
 
 _ARCHS = {"cpu": "cpu", "cuda": "cuda", "vulkan": "vulkan"}
 _current: dict = {}
@@ -30,7 +38,10 @@ def init_taichi(arch: str = "cpu", precision: str = "f64", threads: int | None =
                   log_level=ti.WARN, debug=debug, offline_cache=True)
     if arch == "cpu" and threads:
         kwargs["cpu_max_num_threads"] = int(threads)
+    sigint = _signal.getsignal(_signal.SIGINT)
     ti.init(**kwargs)
+    _interrupt.restore_after(sigint)
+    _interrupt.check()
     got = ti.lang.impl.current_cfg().arch
     if arch != "cpu" and got == ti.cpu:
         raise BackendError(f"backend.arch: {arch} is not available on this machine (Taichi fell back to the CPU)")

@@ -1,6 +1,7 @@
 """Command line: ``taichi-mps run CASE.yaml`` and ``taichi-mps validate CASE.yaml``.
 
-Exit codes: 0 done, 1 the run failed (diverged), 2 bad input (case, override, checkpoint), 130 interrupted.
+Exit codes: 0 done, 1 the run failed (diverged), 2 bad input (case, override, checkpoint, output folder),
+3 the output could not be written (permissions, disk full), 130 interrupted.
 """
 from __future__ import annotations
 
@@ -23,12 +24,31 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument("-o", "--output", help="output folder (default: output.dir of the case)")
     run.add_argument("--restart", metavar="CHECKPOINT", help="continue from a checkpoint .npz")
     run.add_argument("--no-progress", action="store_true", help="no progress bar")
+    run.add_argument("--overwrite", action="store_true",
+                     help="clear an output folder that holds another run (or, on a restart from an older "
+                          "checkpoint of the same run, drop that run's output after the checkpoint)")
     val = sub.add_parser("validate", parents=[common], help="check a case without running it")
     val.add_argument("--print", action="store_true", help="print the resolved case")
     return p
 
 
 def main(argv: list[str] | None = None) -> int:
+    from . import interrupt
+
+    interrupt.install()
+    try:
+        return _main(argv)
+    except KeyboardInterrupt:
+        print("taichi-mps: interrupted", file=sys.stderr)
+        return 130
+    except ImportError:
+        if interrupt.pending():   # Ctrl-C during a C extension's import surfaces as ImportError
+            print("taichi-mps: interrupted", file=sys.stderr)
+            return 130
+        raise
+
+
+def _main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     args = _parser().parse_args(argv)
     overrides = list(args.overrides)
@@ -49,19 +69,27 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{args.case}: ok ({_summary(case)})")
         return 0
     from .io.output import CheckpointError
-    from .runner import Runner
+    from .io.rundir import OutputDirError
+    from .runner import EXIT_IO, Runner
     try:
-        runner = Runner(case, out_dir=args.output, restart=args.restart, command_line=["taichi-mps"] + argv)
-    except (ConfigError, CheckpointError) as exc:
+        runner = Runner(case, out_dir=args.output, restart=args.restart, command_line=["taichi-mps"] + argv,
+                        overwrite=args.overwrite)
+    except (ConfigError, CheckpointError, OutputDirError) as exc:
         print(f"taichi-mps: {exc}", file=sys.stderr)
         return 2
+    except OSError as exc:   # the output folder cannot be created or written
+        print(f"taichi-mps: cannot use the output folder: {exc}", file=sys.stderr)
+        return EXIT_IO
     except KeyboardInterrupt:
-        print("taichi-mps: interrupted before the run started", file=sys.stderr)
+        print("taichi-mps: interrupted before the run started; nothing was written", file=sys.stderr)
         return 130
     try:
         return runner.run()
     except KeyboardInterrupt:  # Ctrl-C outside the time loop (set-up, first output): nothing saved for it
-        print("taichi-mps: interrupted; no checkpoint was written for this point", file=sys.stderr)
+        if runner._fresh and not getattr(runner, "_loop_started", False):
+            print("taichi-mps: interrupted before the run started; nothing was written", file=sys.stderr)
+        else:
+            print("taichi-mps: interrupted; no checkpoint was written for this point", file=sys.stderr)
         return 130
 
 

@@ -210,13 +210,17 @@ class CaseConfig:
     def to_dict(self) -> dict:
         return _to_plain(self)
 
-    def digest(self) -> str:
-        """Hash of the physics-relevant config (output settings excluded), for checkpoints."""
+    def physics_dict(self) -> dict:
+        """The config a restart must keep: all but output settings, the name and time.end."""
         d = self.to_dict()
         d.pop("output", None)
         d.pop("name", None)
         d["time"].pop("end", None)
-        return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()[:16]
+        return d
+
+    def digest(self) -> str:
+        """Hash of the physics-relevant config (output settings excluded), for checkpoints."""
+        return hashlib.sha256(json.dumps(self.physics_dict(), sort_keys=True).encode()).hexdigest()[:16]
 
 
 # ---------------------------------------------------------------------------------------------

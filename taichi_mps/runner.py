@@ -25,15 +25,33 @@ import numpy as np
 
 from .config import CaseConfig, ConfigError, dump_case
 from .geometry import FLUID
-from .io.output import (CheckpointError, CsvLog, VtuSeries, atomic_write_text, load_checkpoint,
-                     prepare_output_dir, save_checkpoint, write_run_info, write_vtu)
+from .io import rundir
+from .io.output import (CheckpointError, CsvLog, VtuSeries, atomic_write_bytes, atomic_write_text, load_checkpoint,
+                        prepare_output_dir, save_checkpoint, write_run_info, write_vtu)
 from .io.progress import Progress
+from . import interrupt
 
 log = logging.getLogger("taichi_mps")
 
 FLUID_COLUMNS = ["ppe_iterations", "ppe_residual", "max_speed", "kinetic_energy", "potential_energy",
                  "front_x", "mean_pressure", "max_pressure", "fluid_particles", "lost_particles"]
 DEM_COLUMNS = ["dem_com_x", "dem_com_y", "dem_kinetic_energy", "dem_max_overlap"]
+EXIT_IO = 3   # the output could not be written (disk full, permissions, ...)
+
+
+class OutputWriteError(RuntimeError):
+    """Writing the output failed during the run (exit code EXIT_IO)."""
+
+
+def next_output_time(t: float, interval: float, t_end: float) -> float:
+    """The first multiple of ``interval`` after ``t`` (the time loop's 1e-12 s tolerance), or t_end.
+
+    On the output grid of the run: a restart with another output.interval continues on the new grid
+    from where the checkpoint is, never writing two outputs at one time."""
+    k = math.floor((t + 1e-12) / interval) + 1
+    while k * interval <= t + 1e-12:
+        k += 1
+    return min(k * interval, t_end)
 
 
 def setup_logging(out_dir: Path | None, verbose: bool = False):
@@ -56,23 +74,31 @@ class Runner:
     """Drives a :class:`Simulation` to ``time.end`` with output every ``output.interval``."""
 
     def __init__(self, case: CaseConfig, out_dir: str | Path | None = None, restart: str | None = None,
-                 command_line: list[str] | None = None):
+                 command_line: list[str] | None = None, overwrite: bool = False):
         self.case = case
         self.out = Path(out_dir if out_dir is not None else case.output.dir)
         self.restart = restart
         self.command_line = command_line or sys.argv
         self.checkpoint = None
+        self.last_checkpoint = None   # (path, t) of the newest checkpoint of this run's state
+        meta = None
         if restart is not None:
             # read and check the checkpoint before anything is written
             arrays, meta = load_checkpoint(restart)
             if meta.get("config_digest") != case.digest():
-                raise ConfigError([f"--restart: {restart} was written for a different case "
-                                   f"(digest {meta.get('config_digest')} != {case.digest()}); only time.end "
-                                   "and output settings may change between a run and its restart"])
+                diff = rundir.config_diff(meta["config"], case.physics_dict()) if isinstance(meta.get("config"), dict) else []
+                what = ("; ".join(diff) if diff else
+                        f"digest {meta.get('config_digest')} != {case.digest()}")
+                raise ConfigError([f"--restart: {restart} was written for a different case ({what}); only "
+                                   "time.end and output settings may change between a run and its restart"])
+            t_ckpt = float(meta.get("t", 0.0))
+            if case.time.end <= t_ckpt + 1e-12:
+                raise ConfigError([f"time.end: {case.time.end:g} s is not after the checkpoint's t = {t_ckpt:.6g} s; "
+                                   "nothing to run (raise it with --set time.end=...)"])
             self.checkpoint = (arrays, meta)
+            self.last_checkpoint = (Path(restart), t_ckpt)
         # problems that are bad input, found before anything is written
-        if self.out.exists() and not self.out.is_dir():
-            raise ConfigError([f"output dir {self.out} exists and is not a folder"])
+        self.plan = rundir.plan(self.out, overwrite, meta, restart)
         from .backend import BackendError
         from .simulation import Simulation
         try:
@@ -80,25 +106,103 @@ class Runner:
             self.sim = Simulation(case)
         except BackendError as exc:
             raise ConfigError([str(exc)]) from None
+        if self.checkpoint is not None:
+            self._check_checkpoint_arrays(self.checkpoint[0])
+
+    def _check_checkpoint_arrays(self, arrays: dict):
+        """Same arrays, shapes and kinds as this case's state: else CheckpointError before any output."""
+        want = self.sim.state_numpy()
+        problems = []
+        for k, v in want.items():
+            if k not in arrays:
+                problems.append(f"no array {k!r}")
+            elif np.shape(arrays[k]) != np.shape(v) or np.asarray(arrays[k]).dtype.kind != np.asarray(v).dtype.kind:
+                problems.append(f"{k} has shape {np.shape(arrays[k])} ({np.asarray(arrays[k]).dtype}), this case needs "
+                                f"{np.shape(v)} ({np.asarray(v).dtype})")
+        if problems:
+            raise CheckpointError(f"--restart {self.restart}: the checkpoint does not fit this case: "
+                                  + "; ".join(problems[:5]))
 
     # ------------------------------------------------------------------------------------------
     def run(self) -> int:
         from .fluid.particles import NeighbourOverflow
         from .simulation import SimulationDiverged
 
+        plan = self.plan
+        created = not plan.state.exists
+        self._loop_started = False
+        self._fresh = plan.mode in ("fresh", "clear", "branch")
+        self._wrote_checkpoint = False
+        try:
+            interrupt.check()
+            return self._run(plan)
+        except KeyboardInterrupt:
+            if self._fresh and not self._wrote_checkpoint and not self._loop_started:
+                self._discard(created)   # interrupted during set-up: leave nothing half-written
+            raise
+        except OSError as exc:
+            self._io_failed(exc)
+            return EXIT_IO
+        except OutputWriteError as exc:
+            self._io_failed(exc.__cause__ or exc)
+            return EXIT_IO
+
+    def _io_failed(self, exc):
+        where = (f"the last good checkpoint is {self.last_checkpoint[0]} (t = {self.last_checkpoint[1]:.6g} s)"
+                 if self.last_checkpoint is not None else "no checkpoint was written")
+        msg = f"cannot write the output in {self.out}: {exc}; {where}"
+        if log.handlers:
+            try:
+                log.error("%s", msg)
+                return
+            except Exception:  # pragma: no cover - the log file itself failed
+                pass
+        print(f"taichi-mps: {msg}", file=sys.stderr)
+
+    def _discard(self, created: bool):
+        """Remove what this run wrote into its (empty or cleared) folder before its time loop started."""
+        import shutil
+
+        for h in list(log.handlers):
+            if isinstance(h, logging.FileHandler):
+                log.removeHandler(h)
+                h.close()
+        if created:
+            shutil.rmtree(self.out, ignore_errors=True)
+        elif self.out.is_dir():
+            rundir.clear_folder(self.out)
+
+    def _run(self, plan) -> int:
+        from .fluid.particles import NeighbourOverflow
+        from .simulation import SimulationDiverged
+
         case = self.case
-        prepare_output_dir(self.out, restart=self.restart is not None)
+        if plan.mode == "clear":
+            rundir.clear_folder(self.out)
+        prepare_output_dir(self.out, restart=True)
+        sim = self.sim
+        info = {"run_id": plan.run_id, "case": case.name, "arch": case.backend.arch,
+                "precision": case.backend.precision, "threads": case.backend.threads,
+                "config_digest": case.digest(), "restart": self.restart,
+                "fluid_particles": getattr(sim, "num_fluid", 0),
+                "cylinders": sim.dem.num_bodies if sim.dem is not None else 0}
+        if plan.parent_run_id is not None:
+            info["parent_run_id"] = plan.parent_run_id
+        if plan.mode in ("continue", "rewind"):
+            old = plan.state.run_info or {}
+            if old.get("start_time"):
+                info["start_time"] = old["start_time"]
+            info["restarts"] = list(old.get("restarts", [])) + [
+                {"checkpoint": str(self.restart), "t": float(self.checkpoint[1].get("t", 0.0)),
+                 "time": _now(), "command_line": list(self.command_line)}]
+        write_run_info(self.out / "run_info.json", info)   # first: the folder names its run
         setup_logging(self.out)
         (self.out / "vtu").mkdir(exist_ok=True)
         (self.out / "checkpoints").mkdir(exist_ok=True)
         atomic_write_text(self.out / "config.resolved.yaml", dump_case(case))
-        sim = self.sim
-        log.info("case %s -> %s: %s", case.name, self.out, sim.describe())
-        write_run_info(self.out / "run_info.json", {
-            "case": case.name, "arch": case.backend.arch, "precision": case.backend.precision,
-            "threads": case.backend.threads, "config_digest": case.digest(), "restart": self.restart,
-            "fluid_particles": getattr(sim, "num_fluid", 0),
-            "cylinders": sim.dem.num_bodies if sim.dem is not None else 0})
+        log.info("case %s -> %s: %s (run %s, %s)", case.name, self.out, sim.describe(), plan.run_id, plan.mode)
+        for note in sim.notes:
+            log.warning("%s", note)
         columns = ["t", "dt", "steps", "wall_time"]
         if sim.fluid is not None:
             columns += FLUID_COLUMNS
@@ -117,12 +221,26 @@ class Runner:
             arrays, meta = self.checkpoint
             sim.load_state(arrays)
             out_index = int(meta["output_index"])
-            for s in (self.series, self.cyl_series):
-                if s is not None:
-                    s.truncate_after(sim.t)
-            self.csv.truncate_after(sim.t)
-            if self.cyl_csv is not None:
-                self.cyl_csv.truncate_after(sim.t)
+            if plan.mode in ("continue", "rewind"):
+                # this run's output after the checkpoint goes; the restart writes it again
+                for s in (self.series, self.cyl_series):
+                    if s is not None:
+                        s.truncate_after(sim.t)
+                self.csv.truncate_after(sim.t)
+                if self.cyl_csv is not None:
+                    self.cyl_csv.truncate_after(sim.t)
+                removed = rundir.drop_after(self.out, out_index, sim.steps)
+                if removed:
+                    log.warning("restart of run %s at t = %.6g s: removed %d files of this run written after the "
+                                "checkpoint (%s%s)", plan.run_id, sim.t, len(removed), ", ".join(removed[:3]),
+                                ", ..." if len(removed) > 3 else "")
+                ck = self.out / "checkpoints" / Path(self.restart).name
+                if not ck.exists():
+                    atomic_write_bytes(ck, Path(self.restart).read_bytes())
+                atomic_write_text(self.out / "checkpoints" / "latest.txt", ck.name + "\n")
+                self.last_checkpoint = (ck, sim.t)
+            else:   # a new folder: its first output is the checkpoint's state
+                self.write_output(out_index)
             log.info("restarted from %s at t = %.6g s (step %d)", self.restart, sim.t, sim.steps)
         else:
             self.write_output(out_index)
@@ -135,13 +253,15 @@ class Runner:
         self._stop_requested = False
         self._forced_stop = False
         old_handlers = {}
+        interrupt.check()   # a Ctrl-C that a library swallowed during set-up
         if _main_thread():
             for sig in (signal.SIGINT, signal.SIGTERM):
                 old_handlers[sig] = signal.signal(sig, self._request_stop)
+        self._loop_started = True
         try:
             with Progress(t_end, enabled=case.output.progress, t_start=sim.t) as progress:
                 while sim.t < t_end - 1e-12:
-                    t_next = min((out_index + 1) * interval, t_end)
+                    t_next = next_output_time(sim.t, interval, t_end)
                     while sim.t < t_next - 1e-12:
                         sim.step(t_next)
                         progress.update(sim.t, sim.steps, self._progress_extra())
@@ -165,8 +285,15 @@ class Runner:
             code = 130
         except (SimulationDiverged, NeighbourOverflow) as exc:
             log.error("%s", exc)
-            log.error("the last checkpoint in %s is the last good state", self.out / "checkpoints")
+            if self.last_checkpoint is not None:
+                log.error("the last good state is %s (t = %.6g s); output after it is from the diverging run",
+                          self.last_checkpoint[0], self.last_checkpoint[1])
+            else:
+                log.error("no checkpoint was written before this (output.checkpoint_every = %d outputs): there is "
+                          "no state to restart from", case.output.checkpoint_every)
             code = 1
+        except OSError as exc:
+            raise OutputWriteError(str(exc)) from exc
         except Exception:
             log.exception("the run stopped on an unexpected error at t = %.6g s; the last checkpoint in %s is the "
                           "last saved state", sim.t, self.out / "checkpoints")
@@ -289,12 +416,20 @@ class Runner:
         path = self.out / "checkpoints" / f"checkpoint_step{sim.steps:09d}.npz"
         save_checkpoint(path, sim.state_numpy(), {
             "config_digest": self.case.digest(), "output_index": index, "t": sim.t, "steps": sim.steps,
-            "arch": self.case.backend.arch, "threads": self.case.backend.threads})
+            "arch": self.case.backend.arch, "threads": self.case.backend.threads, "run_id": self.plan.run_id,
+            "output_interval": self.case.output.interval, "config": self.case.physics_dict()})
         atomic_write_text(self.out / "checkpoints" / "latest.txt", path.name + "\n")
+        self.last_checkpoint = (path, sim.t)
+        self._wrote_checkpoint = True
         log.info("checkpoint %s (t = %.6g s)", path, sim.t)
         return path
 
 
+
+
+def _now() -> str:
+    from datetime import datetime, timezone
+    return datetime.now(timezone.utc).astimezone().isoformat(timespec="seconds")
 
 
 def _main_thread() -> bool:

@@ -14,6 +14,7 @@ import numpy as np
 from .backend import init_from_config
 from .config import CaseConfig
 from .geometry import DUMMY, FLUID, WALL, block_particles, gate_particles, tank_particles
+from .limits import VISCOUS_DT_FACTOR
 
 log = logging.getLogger("taichi_mps")
 
@@ -77,6 +78,23 @@ class Simulation:
         if case.solids is not None:
             from .solids.dem import DEM
             self.dem = DEM(case)
+        self.notes = self._step_limit_notes()   # logged by the runner once its log is set up
+
+    def _step_limit_notes(self) -> list[str]:
+        """Why dt may stay below time.dt_max, with the key that causes it."""
+        tc = self.case.time
+        notes = []
+        if self.fluid is not None and self.viscous_dt < tc.dt_max:
+            notes.append(f"time step limited to {self.viscous_dt:.3g} s (time.dt_max = {tc.dt_max:g} s) by the viscous "
+                         f"limit {VISCOUS_DT_FACTOR} l0^2/nu: fluid.kinematic_viscosity = "
+                         f"{self.case.fluid.kinematic_viscosity:g} m^2/s, domain.particle_spacing = {self.l0:g} m")
+        if self.fluid is None and self.dem is not None and self.dem.stable_dt() < tc.dt_max:
+            s = self.case.solids
+            notes.append(f"time step cut to {self.dem.stable_dt():.3g} s (time.dt_max = {tc.dt_max:g} s) by the DEM: "
+                         f"solids.contact.normal_stiffness = {s.contact.normal_stiffness:g} N/m gives a collision time "
+                         f"of {self.dem.t_coll:.3g} s, sub-steps of {self.dem.dt_dem:.3g} s "
+                         f"(solids.collision_resolution = {s.collision_resolution:g}) and solids.substeps = {s.substeps}")
+        return notes
 
     # ------------------------------------------------------------------------------------------
     def _build_fluid(self):
@@ -116,6 +134,8 @@ class Simulation:
         self.fluid_top = max(b.y[1] for b in case.fluid.blocks)   # H of the reference speed and colour ranges
         g = math.hypot(*case.gravity)
         self.reference_speed = case.time.reference_speed or math.sqrt(2.0 * g * self.fluid_top)
+        nu = case.fluid.kinematic_viscosity
+        self.viscous_dt = VISCOUS_DT_FACTOR * l0 * l0 / nu if nu > 0 else math.inf
 
     def describe(self) -> str:
         parts = []
@@ -133,11 +153,12 @@ class Simulation:
 
         u_ref = sqrt(2 g H) (``time.reference_speed``) is the speed a free surface can reach falling from
         the top of the fluid; without this floor CMPS-HS is unstable once dt exceeds ~0.3 l0 / (1 m/s)
-        while the flow is still slow (measured: dam break with l0 = a/40 blows up at dt = 1e-3 s)."""
+        while the flow is still slow (measured: dam break with l0 = a/40 blows up at dt = 1e-3 s).
+        Explicit viscosity adds dt <= VISCOUS_DT_FACTOR l0^2 / nu (taichi_mps.limits)."""
         tc = self.case.time
         dt = tc.dt_max
         if self.fluid is not None:
-            dt = min(dt, tc.courant * self.l0 / max(self.max_speed, self.reference_speed))
+            dt = min(dt, tc.courant * self.l0 / max(self.max_speed, self.reference_speed), self.viscous_dt)
         if self.fluid is None and self.dem is not None:
             dt = min(dt, self.dem.stable_dt())
         if t_limit is not None:

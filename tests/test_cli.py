@@ -129,6 +129,7 @@ def used_output(tmp_path) -> Path:
     out = tmp_path / "out"
     (out / "checkpoints").mkdir(parents=True)
     (out / "vtu").mkdir()
+    (out / "run_info.json").write_text('{"run_id": "0123456789abcdef", "case": "earlier"}\n')
     (out / "config.resolved.yaml").write_text("name: earlier\n")
     (out / "diagnostics.csv").write_text("t,dt\n0.0,0.001\n")
     (out / "run.log").write_text("earlier log\n")
@@ -171,7 +172,8 @@ def test_bad_input_exit_2(tmp_path, used_output, content, extra, expected):
 def test_unavailable_arch_exit_2(tmp_path, used_output):
     case = write_case(tmp_path / "case.yaml", TINY)
     before = snapshot(used_output)
-    proc = cli("run", case, "-o", used_output, "--arch", "cuda", cwd=tmp_path)
+    # --overwrite: bad input is found before the folder is cleared
+    proc = cli("run", case, "-o", used_output, "--arch", "cuda", "--overwrite", cwd=tmp_path)
     assert proc.returncode == 2, proc.stderr
     assert "backend.arch: cuda is not available" in proc.stderr
     no_traceback(proc)
