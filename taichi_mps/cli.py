@@ -33,16 +33,17 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from . import interrupt
-
-    interrupt.install()
     try:
+        from . import interrupt
+
+        interrupt.install()
         return _main(argv)
     except KeyboardInterrupt:
         print("taichi-mps: interrupted", file=sys.stderr)
         return 130
     except ImportError:
-        if interrupt.pending():   # Ctrl-C during a C extension's import surfaces as ImportError
+        mod = sys.modules.get(f"{__package__}.interrupt")
+        if mod is not None and mod.pending():   # Ctrl-C during a C extension's import surfaces as ImportError
             print("taichi-mps: interrupted", file=sys.stderr)
             return 130
         raise
