@@ -84,6 +84,7 @@ def check_limits(case, errors: list[str]) -> None:
         errors.append(f"output.interval: {o.interval:g} s with time.end = {t.end:g} s gives {count:,} output times "
                       f"(limit {MAX_OUTPUTS:,}); use output.interval >= {t.end / (MAX_OUTPUTS - 1):.3g} s")
     size = o.frames.size
+    bad = []
     if size is not None and all(isinstance(v, int) for v in size):
         bad = [v for v in size if not (MIN_FRAME_SIDE <= v <= MAX_FRAME_SIDE)]
         if bad:
@@ -106,7 +107,7 @@ def check_limits(case, errors: list[str]) -> None:
         return
     if mem is not None:
         need = est["bytes"]
-        if o.frames.enabled and size is not None and all(isinstance(v, int) for v in size):
+        if o.frames.enabled and size is not None and all(isinstance(v, int) for v in size) and not bad:
             need += 16 * size[0] * size[1]
         if need > mem:
             what = (f"about {est['fluid']:,} fluid and {est['walls']:,} wall/dummy particles"

@@ -1,0 +1,305 @@
+"""Hostile case files (issue #9): every malformed case ends in ConfigError with one message per problem
+naming its key path, never a traceback, never output; the loader's caps (size, nesting, aliases,
+duplicate keys); limits found at validation (memory, output count, frame size, viscous step);
+random mutations of the shipped cases (hypothesis).
+
+Pure Python in-process (no Taichi), plus a few CLI subprocesses for what only the CLI shows.
+"""
+from __future__ import annotations
+
+import copy
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import yaml
+
+from taichi_mps import limits, safeyaml
+from taichi_mps.config import CaseConfig, ConfigError, case_from_dict, load_case
+
+CASES_DIR = Path(__file__).resolve().parent.parent / "cases"
+ENV = dict(os.environ, TI_SKIP_VERSION_CHECK="ON")
+
+BASE = {
+    "name": "tiny",
+    "backend": {"arch": "cpu", "precision": "f64", "threads": 2},
+    "domain": {"tank": {"width": 0.2, "height": 0.12}, "particle_spacing": 0.005},
+    "fluid": {"blocks": [{"x": [0.0, 0.05], "y": [0.0, 0.1]}]},
+    "time": {"end": 0.04},
+    "output": {"dir": "out/tiny", "interval": 0.02, "frames": {"size": [160, 96]}},
+}
+BASE_YAML = yaml.safe_dump(BASE, sort_keys=False)
+DEL = object()
+
+
+def _set(d: dict, path: str, value):
+    keys = [int(k) if k.isdigit() else k for k in path.replace("]", "").replace("[", ".").split(".")]
+    node = d
+    for k in keys[:-1]:
+        if isinstance(k, str) and k not in node:
+            node[k] = {}
+        node = node[k]
+    if value is DEL:
+        del node[keys[-1]]
+    else:
+        node[keys[-1]] = value
+
+
+def mutated(**changes) -> dict:
+    d = copy.deepcopy(BASE)
+    for path, value in changes.items():
+        _set(d, path.replace("__", "."), value)
+    return d
+
+
+# name: (a dict change, raw YAML text, or (dict, overrides)), expected key path, expected words
+MALFORMED = {
+    "negative spacing": (mutated(domain__particle_spacing=-0.005), "domain.particle_spacing", "> 0"),
+    "zero spacing": (mutated(domain__particle_spacing=0), "domain.particle_spacing", "> 0"),
+    "spacing a string": (mutated(domain__particle_spacing="fine"), "domain.particle_spacing", "expected a number"),
+    "spacing infinite": (mutated(domain__particle_spacing=float("inf")), "domain.particle_spacing", "finite"),
+    "spacing NaN": (mutated(domain__particle_spacing=float("nan")), "domain.particle_spacing", "finite"),
+    "spacing far too fine": (mutated(domain__particle_spacing=2e-6), "domain.particle_spacing", "particles"),
+    "spacing too coarse": (mutated(domain__particle_spacing=0.04), "domain.particle_spacing", "too coarse"),
+    "tank a list": (mutated(domain__tank=[0.2, 0.12]), "domain.tank", "expected a mapping"),
+    "tank width missing": (mutated(domain__tank__width=DEL), "domain.tank.width", "required"),
+    "wall layers 0": (mutated(domain__wall_layers=0), "domain.wall_layers", ">= 1"),
+    "wall layers float": (mutated(domain__wall_layers=2.5), "domain.wall_layers", "an integer"),
+    "wall layers bool": (mutated(domain__wall_layers=True), "domain.wall_layers", "an integer"),
+    "block with 3 values": (mutated(fluid__blocks=[{"x": [0, 0.02, 0.05], "y": [0, 0.1]}]), "fluid.blocks[0].x",
+                            "2 values"),
+    "block empty": (mutated(fluid__blocks=[{"x": [0.05, 0.0], "y": [0, 0.1]}]), "fluid.blocks[0].x", "empty"),
+    "no blocks": (mutated(fluid__blocks=[]), "fluid.blocks", "at least one"),
+    "blocks a mapping": (mutated(fluid__blocks={"x": [0, 0.05]}), "fluid.blocks", "expected a list"),
+    "density negative": (mutated(fluid__density=-1000), "fluid.density", "> 0"),
+    "viscosity too large for dt_min": (mutated(fluid__kinematic_viscosity=1e4), "fluid.kinematic_viscosity",
+                                       "dt_min"),
+    "scheme typo": (mutated(mps={"scheme": "cmsp-hs"}), "mps.scheme", "did you mean 'cmps-hs'"),
+    "radius out of range": (mutated(mps={"radius_laplacian": 5.5}), "mps.radius_laplacian", "< 5.0"),
+    "tolerance 1": (mutated(mps={"pressure_solver": {"tolerance": 1.0}}), "mps.pressure_solver.tolerance", "< 1.0"),
+    "time end 0": (mutated(time__end=0), "time.end", "> 0"),
+    "time end missing": (mutated(time__end=DEL), "time.end", "required"),
+    "time a number": (mutated(time=1.0), "time", "expected a mapping"),
+    "courant > 1": (mutated(time__courant=2), "time.courant", "<= 1.0"),
+    "output interval 1e-7": (mutated(output__interval=1e-7), "output.interval", "output times"),
+    "output dir empty": (mutated(output__dir=""), "output.dir", "empty"),
+    "output dir a number": (mutated(output__dir=5), "output.dir", "expected a string"),
+    "frame size zero": (mutated(output__frames__size=[0, 0]), "output.frames.size", "8 to 8192"),
+    "frame size negative": (mutated(output__frames__size=[-10, 640]), "output.frames.size", "8 to 8192"),
+    "frame size huge": (mutated(output__frames__size=[100000, 100000]), "output.frames.size", "8 to 8192"),
+    "frame size one value": (mutated(output__frames__size=[640]), "output.frames.size", "2 values"),
+    "color_by typo": (mutated(output__frames__color_by="presure"), "output.frames.color_by", "'pressure'"),
+    "checkpoint_every negative": (mutated(output__checkpoint_every=-1), "output.checkpoint_every", ">= 0"),
+    "gravity 3 values": (mutated(gravity=[0, 0, -9.81]), "gravity", "2 values"),
+    "gate outside": (mutated(gates=[{"x": 0.5, "height": 0.1}]), "gates[0].x", "outside"),
+    "gate not a list": (mutated(gates={"x": 0.1, "height": 0.1}), "gates", "expected a list"),
+    "top-level typo": (mutated(outptu={}), "outptu", "did you mean 'output'"),
+    "threads 0": (mutated(backend__threads=0), "backend.threads", ">= 1"),
+    "arch unknown": (mutated(backend__arch="tpu"), "backend.arch", "one of"),
+    "duplicate key": (BASE_YAML + "time: {end: 1.0}\n", "time", "duplicate key"),
+    "duplicate nested key": (BASE_YAML.replace("  particle_spacing: 0.005",
+                                               "  particle_spacing: 0.005\n  particle_spacing: 0.004"),
+                             "domain.particle_spacing", "duplicate key"),
+    "deep nesting": (BASE_YAML + "extra: " + "[" * 5000 + "]" * 5000 + "\n", "<case>", "nested deeper"),
+    "alias bomb": ("a: &a [x, x, x, x, x, x, x, x, x, x]\n"
+                   + "".join(f"{chr(98 + i)}: &{chr(98 + i)} [" + ", ".join([f"*{chr(97 + i)}"] * 10) + "]\n"
+                             for i in range(8)), "", "expands to more than"),
+    "recursive alias": ("a: &a [*a]\n", "a[0]", "refers to itself"),
+    "not a mapping": ("- 1\n- 2\n", "<case>", "must be a mapping"),
+    "set index into a mapping": ((BASE, ["mps[0]=1"]), "mps", "is a mapping"),
+    "set key into a list": ((BASE, ["fluid.blocks.x=1"]), "fluid.blocks", "is a list"),
+}
+
+
+def _load(spec, tmp_path):
+    if isinstance(spec, tuple):
+        data, overrides = spec
+        return case_from_dict(copy.deepcopy(data), overrides)
+    if isinstance(spec, str):
+        p = tmp_path / "case.yaml"
+        p.write_text(spec)
+        return load_case(p)
+    return case_from_dict(spec)
+
+
+def test_at_least_30_malformed_cases():
+    assert len(MALFORMED) >= 30
+
+
+@pytest.mark.parametrize("spec, key, words", list(MALFORMED.values()), ids=list(MALFORMED))
+def test_malformed_case(spec, key, words, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    before = sorted(p.name for p in tmp_path.iterdir())
+    with pytest.raises(ConfigError) as exc:
+        _load(spec, tmp_path)
+    errs = exc.value.errors
+    assert len(errs) == 1, errs                      # one message for one problem
+    assert words in errs[0], errs
+    head = errs[0].split(": ", 2)[1] if isinstance(spec, tuple) else errs[0]   # "--set TEXT: key ..."
+    if key:
+        assert head.split(":")[0].strip().startswith(key), errs   # the message starts with the key path
+    after = sorted(p.name for p in tmp_path.iterdir())
+    assert [a for a in after if a not in before] in ([], ["case.yaml"])   # no output written
+
+
+def test_several_problems_one_message_each():
+    with pytest.raises(ConfigError) as exc:
+        case_from_dict(mutated(output__interval=1e-8, output__frames__size=[0, 5], output__dir=""))
+    keys = sorted(e.split(":")[0] for e in exc.value.errors)
+    assert keys == ["output.dir", "output.frames.size", "output.interval"], exc.value.errors
+
+
+def test_duplicate_key_names_the_lines(tmp_path):
+    p = tmp_path / "case.yaml"
+    p.write_text(BASE_YAML + "time: {end: 1.0}\n")
+    with pytest.raises(ConfigError) as exc:
+        load_case(p)
+    first = BASE_YAML.splitlines().index("time:") + 1
+    assert f"line {first} and line {len(BASE_YAML.splitlines()) + 1}" in exc.value.errors[0]
+
+
+def test_input_size_is_capped_before_parsing(tmp_path, monkeypatch):
+    monkeypatch.setattr(safeyaml, "MAX_BYTES", 1000)
+    p = tmp_path / "case.yaml"
+    p.write_text(BASE_YAML + "junk:\n" + "".join(f"  - {i}\n" for i in range(500)))
+    with pytest.raises(ConfigError) as exc:
+        load_case(p)
+    assert "larger than" in exc.value.errors[0]
+
+
+def test_unknown_keys_are_capped():
+    data = mutated(**{f"k{i}": 1 for i in range(5000)})
+    with pytest.raises(ConfigError) as exc:
+        case_from_dict(data)
+    errs = exc.value.errors
+    assert len(errs) == 11 and "4,990 more unknown keys" in errs[-1], errs[-3:]
+    assert len(str(exc.value).splitlines()) <= 60
+
+
+def test_memory_estimate_refuses_what_does_not_fit(monkeypatch):
+    case = case_from_dict(BASE)
+    est = limits.estimate(case)
+    assert est["fluid"] == 200 and est["n"] > 200
+    monkeypatch.setattr(limits, "available_memory", lambda: int(est["bytes"] // 2))
+    with pytest.raises(ConfigError) as exc:
+        case_from_dict(BASE)
+    msg = exc.value.errors[0]
+    assert msg.startswith("domain.particle_spacing:") and "memory" in msg and "available" in msg
+    monkeypatch.setattr(limits, "available_memory", lambda: int(est["bytes"] * 2))
+    assert isinstance(case_from_dict(BASE), CaseConfig)
+
+
+def test_output_count_limit_is_stated():
+    ok = case_from_dict(mutated(time__end=1.0, output__interval=1.0 / (limits.MAX_OUTPUTS - 1)))
+    assert ok.output.interval > 0
+    with pytest.raises(ConfigError) as exc:
+        case_from_dict(mutated(time__end=1.0, output__interval=1.0 / limits.MAX_OUTPUTS))
+    assert f"limit {limits.MAX_OUTPUTS:,}" in exc.value.errors[0]
+
+
+def test_stdin_and_pipes_are_read(tmp_path):
+    proc = subprocess.run([sys.executable, "-m", "taichi_mps", "validate", "/dev/stdin"], input=BASE_YAML,
+                          capture_output=True, text=True, env=ENV, cwd=tmp_path, timeout=60)
+    assert proc.returncode == 0, proc.stderr
+    assert "ok" in proc.stdout
+    r, w = os.pipe()
+    os.write(w, BASE_YAML.encode())
+    os.close(w)
+    try:
+        case = load_case(f"/proc/self/fd/{r}" if Path("/proc/self/fd").is_dir() else f"/dev/fd/{r}")
+    finally:
+        os.close(r)
+    assert case.name == "tiny"
+
+
+@pytest.mark.parametrize("text, words", [
+    ("a: &a [x, x, x, x, x, x, x, x, x, x]\n" + "".join(
+        f"{chr(98 + i)}: &{chr(98 + i)} [" + ", ".join([f"*{chr(97 + i)}"] * 10) + "]\n" for i in range(8)),
+     "expands to more than"),
+    ("x: " + "[" * 5000 + "]" * 5000 + "\n", "nested deeper"),
+    (BASE_YAML + "time: {end: 1}\n", "time: duplicate key"),
+    (BASE_YAML + "".join(f"k{i}: 1\n" for i in range(20000)), "more unknown keys"),
+], ids=["alias-bomb", "deep-nesting", "duplicate-key", "many-unknown-keys"])
+def test_hostile_files_through_the_cli(tmp_path, text, words):
+    p = tmp_path / "case.yaml"
+    p.write_text(text)
+    for cmd in (["validate", p], ["run", p, "-o", tmp_path / "out"]):
+        proc = subprocess.run([sys.executable, "-m", "taichi_mps", *map(str, cmd)], capture_output=True, text=True,
+                              env=ENV, cwd=tmp_path, timeout=60)
+        assert proc.returncode == 2, proc.stderr
+        assert words in proc.stderr and "Traceback" not in proc.stderr, proc.stderr[-2000:]
+        assert len(proc.stderr.splitlines()) <= 60
+    assert sorted(q.name for q in tmp_path.iterdir()) == ["case.yaml"]
+
+
+# ---------------------------------------------------------------------------------------------
+# Property: random mutations of the shipped cases never crash the loader
+# ---------------------------------------------------------------------------------------------
+hypothesis = pytest.importorskip("hypothesis")
+from hypothesis import HealthCheck, given, settings  # noqa: E402
+from hypothesis import strategies as st  # noqa: E402
+
+SHIPPED = {p.name: yaml.safe_load(p.read_text()) for p in sorted(CASES_DIR.glob("*.yaml"))}
+
+_scalars = st.one_of(st.none(), st.booleans(), st.integers(-10 ** 12, 10 ** 12),
+                     st.floats(allow_nan=True, allow_infinity=True), st.text(max_size=8),
+                     st.sampled_from(["auto", "pcg", "cmps-hs", "1e-6", "2024-01-01", "", "[]"]))
+_values = st.recursive(_scalars, lambda kids: st.one_of(st.lists(kids, max_size=4),
+                                                        st.dictionaries(st.text(max_size=6), kids, max_size=3)),
+                       max_leaves=8)
+
+
+def _paths(node, prefix=()):
+    yield prefix
+    if isinstance(node, dict):
+        for k, v in node.items():
+            yield from _paths(v, prefix + (k,))
+    elif isinstance(node, list):
+        for i, v in enumerate(node):
+            yield from _paths(v, prefix + (i,))
+
+
+@st.composite
+def _mutations(draw):
+    name = draw(st.sampled_from(sorted(SHIPPED)))
+    data = copy.deepcopy(SHIPPED[name])
+    for _ in range(draw(st.integers(1, 3))):
+        paths = [p for p in _paths(data) if p]
+        if not paths:
+            break
+        path = draw(st.sampled_from(paths))
+        parent = data
+        for k in path[:-1]:
+            parent = parent[k]
+        op = draw(st.sampled_from(["replace", "delete", "add", "scale"]))
+        last = path[-1]
+        if op == "replace":
+            parent[last] = draw(_values)
+        elif op == "delete":
+            if isinstance(parent, dict):
+                del parent[last]
+            else:
+                parent.pop(last)
+        elif op == "add" and isinstance(parent, dict):
+            parent[draw(st.text(max_size=6))] = draw(_values)
+        elif op == "scale" and isinstance(parent[last], (int, float)) and not isinstance(parent[last], bool):
+            parent[last] = parent[last] * draw(st.sampled_from([-1, 0, 1e-9, 1e-3, 10, 1e9]))
+        if not isinstance(data, dict):
+            break
+    return data
+
+
+@settings(max_examples=200, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(_mutations())
+def test_mutated_cases_never_crash_the_loader(data):
+    try:
+        case = case_from_dict(data)
+    except ConfigError as exc:
+        assert exc.errors and all(isinstance(e, str) and ": " in e for e in exc.errors)
+        return
+    # a valid mutation builds its config: round trip and the particle set-up's inputs
+    assert isinstance(case, CaseConfig)
+    assert case_from_dict(case.to_dict()) == case
+    assert limits.estimate(case)["bytes"] > 0
