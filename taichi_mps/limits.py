@@ -18,7 +18,9 @@ MAX_FRAME_SIDE = 8192
 # lattice is 2 / max eigenvalue = 1.0 l0^2 / nu at re = 3.1 l0 (max eigenvalue 2.0 nu / l0^2, the
 # checkerboard mode); c = 0.125 keeps a factor 8 for compressed and disordered neighbourhoods.
 VISCOUS_DT_FACTOR = 0.125
-BASE_MEMORY = 400 * 1024 ** 2       # Python, Taichi runtime and LLVM, measured order of magnitude
+# Measured peak RSS (f64, CPU, dam break, build + 3 steps): 136 MB at 3.9k particles, 253 MB at 47.8k:
+# ~125 MB base and 2.67 kB per particle; the estimate below gives 2.76 kB per particle + 200 MB.
+BASE_MEMORY = 200 * 1024 ** 2       # Python, Taichi runtime and LLVM
 INDEX_LIMIT = 2 ** 31 - 1           # Taichi fields are indexed with i32
 
 
@@ -66,12 +68,12 @@ def estimate(case) -> dict:
         cells = math.ceil(w / (re * l0)) * math.ceil(h / (re * l0))
         order_cells = math.ceil(w / l0) * math.ceil(h / l0)
         # per particle: state, neighbour list (4k), PPE coefficients (8k), CSR copy (12k), ~240 B of
-        # scalar fields; +30 % for numpy copies at set-up and output
+        # scalar fields; +60 % for numpy copies at set-up and output (fitted to the measurement above)
         per = 236 + 24 * k
         if case.mps.pressure_solver.method == "direct":
             per += 3 * 16 * (k + 1)                     # triplets and the Cholesky factor
         out.update(fluid=fluid, n=n, k=k, cells=cells + order_cells,
-                   bytes=BASE_MEMORY + 1.3 * (per * n + 8 * (cells + order_cells)))
+                   bytes=BASE_MEMORY + 1.6 * (per * n + 8 * (cells + order_cells)))
     return out
 
 

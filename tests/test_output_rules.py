@@ -318,3 +318,43 @@ def test_viscous_and_dem_step_limits_are_applied_and_said(tmp_path):
                          ["solids.contact.normal_stiffness=1e12", "solids.substeps=1"])
     notes = Simulation(dem_case).notes
     assert any("solids.contact.normal_stiffness" in n and "solids.substeps = 1" in n for n in notes), notes
+
+
+def test_legacy_folder_without_run_id_continues_from_its_own_checkpoint(base_run, tmp_path):
+    """Folders and checkpoints written before run ids: a checkpoint inside the folder is that run's."""
+    from taichi_mps.io import rundir
+
+    out = copy_run(base_run, tmp_path)
+    info = json.loads((out / "run_info.json").read_text())
+    del info["run_id"]
+    (out / "run_info.json").write_text(json.dumps(info))
+    ck = ckpt_at(out, 0.04)
+    _, meta = load_checkpoint(ck)
+    del meta["run_id"]
+    assert rundir.plan(out, False, meta, ck).mode == "continue"
+    with pytest.raises(rundir.OutputDirError):
+        rundir.plan(out, False, dict(meta, steps=0), ckpt_at(out, 0.02))   # older: refused
+    elsewhere = tmp_path / "elsewhere.npz"
+    shutil.copy(ck, elsewhere)
+    with pytest.raises(rundir.OutputDirError):
+        rundir.plan(out, False, meta, elsewhere)   # not provably this run's
+
+
+def test_unwritable_output_folder_is_found_before_the_run(tmp_path, monkeypatch):
+    from taichi_mps.io import rundir
+
+    monkeypatch.setattr(rundir.os, "access", lambda p, mode: False)
+    with pytest.raises(PermissionError, match="not writable"):
+        rundir.check_output_path(tmp_path / "new" / "run")
+    # through the command line (in-process: as root the real permission check cannot fail)
+    import signal as _signal
+    from taichi_mps import cli as cli_mod
+
+    case = tmp_path / "tiny.yaml"
+    case.write_text(yaml.safe_dump(TINY, sort_keys=False))
+    old = _signal.getsignal(_signal.SIGINT)
+    try:
+        assert cli_mod.main(["run", str(case), "-o", str(tmp_path / "new" / "run")]) == 3
+    finally:
+        _signal.signal(_signal.SIGINT, old)
+    assert not (tmp_path / "new").exists()

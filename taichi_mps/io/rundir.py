@@ -118,7 +118,15 @@ def plan(path, overwrite: bool, restart_meta: Optional[dict] = None, restart_pat
                 "or pass --overwrite to clear it")
     if restart_meta is not None:
         rid = restart_meta.get("run_id")
-        if st.exists and rid is not None and st.run_id == rid:
+        same = st.exists and rid is not None and st.run_id == rid
+        if not same and rid is None and st.run_info is not None and st.run_id is None and restart_path is not None:
+            # a checkpoint and folder from before run ids: the same run when the checkpoint lies in its folder
+            try:
+                same = Path(restart_path).resolve().parent == (Path(path) / "checkpoints").resolve()
+            except OSError:
+                same = False
+        if same:
+            rid = rid or new_run_id()
             steps = int(restart_meta.get("steps", -1))
             later = [name for s, name in st.checkpoints if s > steps]
             if not later:
