@@ -125,9 +125,6 @@ class Runner:
 
     # ------------------------------------------------------------------------------------------
     def run(self) -> int:
-        from .fluid.particles import NeighbourOverflow
-        from .simulation import SimulationDiverged
-
         plan = self.plan
         created = not plan.state.exists
         self._loop_started = False
