@@ -491,7 +491,8 @@ def apply_override(data: dict, parts: list, value, text: str):
             raise ConfigError([f"--set {text}: {'.'.join(map(str, parts[:i]))} is not a mapping"])
         _check_key(node, p, parts[:i], text)
         if p not in node or node[p] is None:
-            node[p] = [] if isinstance(nxt, int) else {}
+            default = _schema_default(parts[:i + 1])   # e.g. gravity[1]=... starts from the default gravity
+            node[p] = default if isinstance(default, list) else ([] if isinstance(nxt, int) else {})
         node = node[p]
     last = parts[-1]
     if isinstance(node, list):
@@ -543,6 +544,21 @@ def _schema_type(parts):
             return None
         tp = opts[0]
     return tp
+
+
+def _schema_default(parts):
+    """The default value (plain) of the key at ``parts``, or None."""
+    parent = _schema_type(parts[:-1])
+    if not dataclasses.is_dataclass(parent) or not isinstance(parts[-1], str):
+        return None
+    for f in dataclasses.fields(parent):
+        if f.name == parts[-1]:
+            if f.default is not dataclasses.MISSING:
+                return _to_plain(f.default) if isinstance(f.default, (list, tuple)) else None
+            if f.default_factory is not dataclasses.MISSING:
+                v = f.default_factory()
+                return _to_plain(v) if isinstance(v, (list, tuple)) else None
+    return None
 
 
 def _check_key(node: dict, p, parts, text):

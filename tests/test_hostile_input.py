@@ -144,6 +144,13 @@ def test_malformed_case(spec, key, words, tmp_path, monkeypatch):
     assert [a for a in after if a not in before] in ([], ["case.yaml"])   # no output written
 
 
+def test_set_an_item_of_a_default_list():
+    assert case_from_dict(BASE, ["gravity[1]=-1.62"]).gravity == (0.0, -1.62)
+    with pytest.raises(ConfigError) as exc:
+        case_from_dict(BASE, ["gravity[2]=1"])
+    assert "gravity has 2 items" in exc.value.errors[0]
+
+
 def test_several_problems_one_message_each():
     with pytest.raises(ConfigError) as exc:
         case_from_dict(mutated(output__interval=1e-8, output__frames__size=[0, 5], output__dir=""))

@@ -207,6 +207,10 @@ def test_refused_restart_names_the_key_that_differs(base_run, tmp_path):
     assert proc.returncode == 2, proc.stderr
     assert "backend.threads: 2 in the checkpoint, 1 now" in proc.stderr
     assert not (tmp_path / "x").exists()
+    proc = cli("run", base_run[1], "-o", tmp_path / "x", "--restart", ckpt_at(base_run[2], 0.02),
+               "--set", "time.end=0.01", cwd=tmp_path)
+    assert proc.returncode == 2 and "time.end: 0.01 s is not after the checkpoint" in proc.stderr, proc.stderr
+    assert not (tmp_path / "x").exists()
 
 
 def test_diverged_run_says_what_checkpoint_exists(base_run, tmp_path):
