@@ -3,7 +3,8 @@ naming its key path, never a traceback, never output; the loader's caps (size, n
 duplicate keys); limits found at validation (memory, output count, frame size, viscous step);
 random mutations of the shipped cases (hypothesis).
 
-Pure Python in-process (no Taichi), plus a few CLI subprocesses for what only the CLI shows.
+In-process without Taichi kernels (the particle set-up is numpy), plus a few CLI subprocesses for what only
+the CLI shows.
 """
 from __future__ import annotations
 
@@ -309,4 +310,11 @@ def test_mutated_cases_never_crash_the_loader(data):
     # a valid mutation builds its config: round trip and the particle set-up's inputs
     assert isinstance(case, CaseConfig)
     assert case_from_dict(case.to_dict()) == case
-    assert limits.estimate(case)["bytes"] > 0
+    est = limits.estimate(case)
+    assert est["bytes"] > 0
+    if case.fluid is not None and est["n"] < 20_000:   # the particle set-up (numpy) of small valid cases
+        from taichi_mps.geometry import FLUID
+        from taichi_mps.simulation import build_fluid_particles
+
+        pos, types, _ = build_fluid_particles(case)
+        assert len(pos) == len(types) <= est["n"] and (types == FLUID).sum() <= est["fluid"]
