@@ -3,7 +3,7 @@
 Output folder layout::
 
     config.resolved.yaml   the case after defaults and --set overrides
-    run_info.json          versions, arch, precision, threads, command line, start time
+    run_info.json          run id, versions, arch, precision, threads, command line, start time, restarts
     run.log                the log
     diagnostics.csv        one row per output time
     particles.vtu.series   ParaView index of vtu/particles_NNNNNN.vtu
@@ -11,6 +11,9 @@ Output folder layout::
     cylinders.csv          (solids) id, t, x, y, angle, u, v, omega per output time
     frames/frame_NNNNNN.png
     checkpoints/checkpoint_stepNNNNNNNNN.npz   every output.checkpoint_every outputs, at the end and on Ctrl-C
+
+What a run may do with a folder that holds output already: :mod:`taichi_mps.io.rundir`.
+Exit codes of :meth:`Runner.run`: 0 done, 1 diverged, 3 output not writable (EXIT_IO), 130 interrupted.
 """
 from __future__ import annotations
 

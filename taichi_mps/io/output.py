@@ -117,10 +117,10 @@ def _to_json(obj: Any, indent: Optional[int] = 2) -> str:
 def prepare_output_dir(path, restart: bool = False) -> Path:
     """Create the output folder (and its parents); never deletes or moves anything.
 
-    A fresh run into a folder that already holds files logs one warning: files with the names this
-    run writes are replaced (the series index and the CSV are started again), any others stay as they
-    are. Raises ``NotADirectoryError`` when ``path`` is a file and ``PermissionError`` when the
-    folder cannot be written.
+    What a run may do with a folder that already holds output is decided before this, by
+    :mod:`taichi_mps.io.rundir` (the runner calls this with ``restart=True``). With ``restart=False``
+    a folder that already holds files logs one warning. Raises ``NotADirectoryError`` when ``path`` is
+    a file and ``PermissionError`` when the folder cannot be written.
     """
     path = Path(path)
     if path.exists() and not path.is_dir():
