@@ -149,7 +149,7 @@ class Simulation:
                               gravity=case.gravity, scheme=m.scheme, radius_gradient=m.radius_gradient,
                               radius_laplacian=m.radius_laplacian, surface_threshold=m.surface_threshold,
                               relaxation=m.relaxation, density_correction=m.density_correction,
-                              wall_source=m.wall_source, gradient=m.gradient, source=m.source,
+                              wall_source=m.wall_source, gradient=self._gradient(), source=m.source,
                               collision=m.collision, variable_density=self._variable_density())
         self.solver = make_pressure_solver(self.fluid, m.pressure_solver, case.backend.arch)
         if case.backend.arch != "cpu":
@@ -176,6 +176,19 @@ class Simulation:
         self.reference_speed = case.time.reference_speed or math.sqrt(2.0 * g * self.fluid_top)
         nu = case.fluid.kinematic_viscosity
         self.viscous_dt = VISCOUS_DT_FACTOR * l0 * l0 / nu if nu > 0 else math.inf
+
+    def _gradient(self) -> str:
+        """mps.gradient, with 'auto' resolved to 'standard' in a coupled scene: the CMPS pair sum (p_i + p_j)
+        carries an error 2 p_i sum r w / r^2 off the lattice that grows with depth, and the force on a body is
+        that gradient integrated over the disk (measured: an aluminium disk D = 10 mm, D/l0 = 4, stops in
+        mid-water 16 cm deep with the CMPS gradient in every model; with the standard gradient it settles at
+        0.28 m/s and lands)."""
+        m = self.case.mps
+        if m.gradient == "auto" and self.coupling_model is not None:
+            log.info("coupled scene: mps.gradient auto -> standard (consistent off the lattice; set mps.gradient: "
+                     "cmps for the momentum-conserving pair sum)")
+            return "standard"
+        return m.gradient
 
     def _variable_density(self) -> bool:
         from .coupling import needs_variable_density
