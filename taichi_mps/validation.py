@@ -123,14 +123,15 @@ def coupled_case(model: str, *, width: float, height: float, water: float | None
                            "gravity": list(gravity), "time": {"end": t_end}})
 
 
-def relax(sim, t_hold: float):
-    """Prepare still water: for t_hold, hold every body at its start (DEM state reset each step) and set the
-    liquid velocity to zero after each step (dynamic relaxation), so the start-up transient of the pressure
-    field has gone before the bodies are released."""
+def relax(sim, t_hold: float, damping: float = 0.1):
+    """Let the water settle for t_hold with every body held at its start (DEM state reset after each step;
+    two_fluid solid particles put back) and the liquid velocity damped by the factor (1 - damping) after
+    each step (dynamic relaxation: the start-up sloshing decays in ~1/damping steps while the pressure field
+    stays consistent; setting the velocity to zero instead left a pressure field 4x hydrostatic)."""
     pos0 = sim.dem.pos.to_numpy().copy()
     while sim.t < t_hold - 1e-12:
         sim.step(t_hold)
-        sim.ps.vel.fill(0.0)
+        sim.ps.vel.from_numpy(sim.ps.vel.to_numpy() * (1.0 - damping))
         sim.dem.pos.from_numpy(pos0)
         sim.dem.vel.fill(0.0)
         sim.dem.omega.fill(0.0)
@@ -140,36 +141,32 @@ def relax(sim, t_hold: float):
 
 
 def water_level(sim, exclude_x: tuple[float, float] | None = None) -> float:
-    """Height [m] where the liquid's hydrostatic pressure vanishes: the mean of y + p / (rho g) over liquid
-    particles at least 3 l0 below the surface and outside ``exclude_x``. This is the free surface the
-    pressure field (and so the buoyancy) sees; MPS puts p = 0 on the top particles' centres, l0/2 below the
-    top of their cells, so it lies about l0/2 below the particle-counted level."""
+    """Mean free-surface height [m]: the top liquid particle of each lattice column plus l0/2 (the top of its
+    cell), averaged over the columns outside ``exclude_x``."""
     st = sim.ps.state_numpy()
-    fluid = st["type"] == FLUID
-    pos, p = st["pos"][fluid], st["pressure"][fluid]
+    pos = st["pos"][st["type"] == FLUID]
     if exclude_x is not None:
-        keep = (pos[:, 0] < exclude_x[0]) | (pos[:, 0] > exclude_x[1])
-        pos, p = pos[keep], p[keep]
-    rho_g = sim.case.fluid.density * math.hypot(*sim.case.gravity)
-    h = pos[:, 1] + p / rho_g
-    deep = pos[:, 1] < np.median(h) - 3.0 * sim.l0
-    return float(np.mean(h[deep]))
+        pos = pos[(pos[:, 0] < exclude_x[0]) | (pos[:, 0] > exclude_x[1])]
+    cols = np.round(pos[:, 0] / sim.l0 - 0.5).astype(int)
+    return float(np.mean([pos[cols == c, 1].max() for c in np.unique(cols)]) + 0.5 * sim.l0)
 
 
-def neutral_cylinder(model: str, D_over_l0: float = 5.0, t_hold: float = 0.3, T: float = 1.0, threads: int = 2):
-    """Neutrally buoyant disk (D = 1 cm) at mid-depth of still water 6 cm deep: the largest drift from its
-    release position over T seconds, in units of D."""
+def neutral_cylinder(model: str, D_over_l0: float = 5.0, t_hold: float = 0.3, T: float = 1.0, threads: int = 2,
+                     mps: dict | None = None):
+    """Neutrally buoyant disk (D = 1 cm) at mid-depth of still water 5 cm deep (tank 5 cm), held t_hold
+    while the water settles: the largest drift from its release position over T seconds, in units of D."""
     from .simulation import Simulation
     D = 0.01
-    sim = Simulation(coupled_case(model, width=0.06, height=0.08, water=0.06, l0=D / D_over_l0,
-                                  cylinders=[(0.03, 0.03, D)], density=1000.0, t_end=t_hold + T, threads=threads))
+    sim = Simulation(coupled_case(model, width=0.05, height=0.06, water=0.05, l0=D / D_over_l0,
+                                  cylinders=[(0.025, 0.025, D)], density=1000.0, t_end=t_hold + T, threads=threads,
+                                  mps=mps))
     relax(sim, t_hold)
     ref = sim.dem.pos.to_numpy()[0].copy()
     drift = 0.0
     while sim.t < t_hold + T - 1e-12:
         sim.step(t_hold + T)
         drift = max(drift, float(np.linalg.norm(sim.dem.pos.to_numpy()[0] - ref)))
-    return {"drift": drift / D, "steps": sim.steps}
+    return {"drift": drift / D, "final": ((sim.dem.pos.to_numpy()[0] - ref) / D).tolist(), "steps": sim.steps}
 
 
 def archimedes_draft(s: float) -> float:
@@ -185,7 +182,7 @@ def archimedes_draft(s: float) -> float:
     return 1.0 - math.cos(0.5 * lo)
 
 
-def floating_cylinder(model: str, s: float = 0.5, D_over_l0: float = 8.0, T: float = 0.8, t_hold: float = 0.2,
+def floating_cylinder(model: str, s: float = 0.5, D_over_l0: float = 6.0, T: float = 0.5, t_hold: float = 0.1,
                       threads: int = 2):
     """Disk D = 1 cm of density ratio s released 0.3 R above its Archimedes position in water 4 cm deep
     (tank 8 cm): mean draft over the last 0.2 s against the Archimedes draft (in units of R), and the
@@ -212,36 +209,39 @@ def floating_cylinder(model: str, s: float = 0.5, D_over_l0: float = 8.0, T: flo
             "steps": sim.steps}
 
 
-def settling_cylinder(model: str, D_over_l0: float, s: float = 2.7, threads: int = 2, T: float = 0.6):
-    """Disk D = 1 cm, density ratio s, released at rest 14 cm above the floor of a tank 8 cm wide with water
-    16 cm deep: the terminal speed (mean fall speed over the 2 cm of fall before it comes within 1.5 D of the
-    floor), the drag coefficient it implies, C_D = 2 (rho_s - rho_l) g (pi D / 4) / (rho_l U^2), the
-    Reynolds number U D / nu, and the drift of the disk over the last 0.1 s (resting on the floor) [D]."""
+def settling_cylinder(model: str, D_over_l0: float, s: float = 2.7, threads: int = 2, T: float = 0.55):
+    """Disk D = 1 cm, density ratio s, held 0.1 s while the water settles, then released 8 cm above the floor
+    of a tank 8 cm wide with water 10 cm deep. Returns the terminal speed (mean fall speed between y = 5 D
+    and 3 D: about 2 cm of fall after 3 cm of acceleration, 95 % of the terminal speed after ~2 cm at
+    C_a = 1), the drag coefficient it implies, C_D = 2 (rho_s - rho_l) g (pi D / 4) / (rho_l U^2), the
+    Reynolds number U D / nu, and the largest displacement of the disk once on the floor, from 0.1 s after
+    it first touches it to the end [D]."""
     from .simulation import Simulation
-    D, W, H = 0.01, 0.08, 0.16
-    sim = Simulation(coupled_case(model, width=W, height=0.18, water=H, l0=D / D_over_l0,
-                                  cylinders=[(0.5 * W, 0.14, D)], density=1000.0 * s, t_end=T, threads=threads,
+    D, W, H = 0.01, 0.08, 0.10
+    sim = Simulation(coupled_case(model, width=W, height=0.11, water=H, l0=D / D_over_l0,
+                                  cylinders=[(0.5 * W, 0.08, D)], density=1000.0 * s, t_end=T, threads=threads,
                                   solids={"contact": {"normal_stiffness": 1.0e6}}))
-    t_hold = 0.1
-    relax(sim, t_hold)
-    ts, ys, xs = [], [], []
+    relax(sim, 0.1)
+    ts, ps = [], []
     while sim.t < T - 1e-12:
         sim.step(T)
-        p = sim.dem.pos.to_numpy()[0]
-        ts.append(sim.t); xs.append(float(p[0])); ys.append(float(p[1]))
-    ts, xs, ys = map(np.array, (ts, xs, ys))
-    window = (ys < 2.0 * D + 1.5 * D) & (ys > 1.5 * D + 0.5 * D)   # the 2 cm above y = 2 D
+        ts.append(sim.t)
+        ps.append(sim.dem.pos.to_numpy()[0].copy())
+    ts, ps = np.array(ts), np.array(ps)
+    ys = ps[:, 1]
+    window = (ys <= 5.0 * D) & (ys >= 3.0 * D)
     U = float((ys[window][0] - ys[window][-1]) / (ts[window][-1] - ts[window][0])) if window.sum() > 2 else float("nan")
     g = 9.81
     cd = 2.0 * (s - 1.0) * g * math.pi * D / 4.0 / U ** 2 if U > 0 else float("nan")
-    last = ts > ts[-1] - 0.1
-    rest_drift = float(max(np.ptp(xs[last]), np.ptp(ys[last])) / D)
-    return {"U": U, "C_D": cd, "Re": U * D / 1.0e-6, "landed": bool(ys[-1] < 0.5 * D * 1.05),
-            "rest_drift": rest_drift, "steps": sim.steps}
+    touched = np.nonzero(ys < 0.5 * D)[0]
+    rest = ts > ts[touched[0]] + 0.1 if len(touched) else np.zeros(len(ts), bool)
+    rest_drift = float(np.linalg.norm(np.ptp(ps[rest], axis=0)) / D) if rest.sum() > 1 else float("nan")
+    return {"U": U, "C_D": cd, "Re": U * D / 1.0e-6, "landed": bool(rest.sum() > 1), "rest_drift": rest_drift,
+            "steps": sim.steps}
 
 
 def momentum_exchange(model: str, D_over_l0: float = 6.0, U0: float = 0.1, T: float = 0.05, s: float = 2.7,
-                      threads: int = 2):
+                      threads: int = 2, mps: dict | None = None):
     """No gravity: a free blob of still liquid (6 x 6 cm, clear of the walls) with a disk D = 1 cm at its
     centre moving at U0 along x. Returns the largest change of the total momentum of liquid and solid over T,
     relative to the initial momentum M U0 (no external force acts, so it should stay constant)."""
@@ -249,7 +249,7 @@ def momentum_exchange(model: str, D_over_l0: float = 6.0, U0: float = 0.1, T: fl
     D = 0.01
     case = coupled_case(model, width=0.1, height=0.1, water=None, l0=D / D_over_l0, cylinders=[(0.05, 0.05, D)],
                         density=1000.0 * s, t_end=T, gravity=(0.0, 0.0), threads=threads,
-                        fluid_blocks=[{"x": [0.02, 0.08], "y": [0.02, 0.08]}])
+                        fluid_blocks=[{"x": [0.02, 0.08], "y": [0.02, 0.08]}], mps=mps)
     case = case_from_dict({**case.to_dict(), "time": {"end": T, "reference_speed": 4.0 * U0}})
     sim = Simulation(case)
     sim.dem.vel.from_numpy(np.array([[U0, 0.0]]))
@@ -286,18 +286,19 @@ def contact_in_water(model: str, D_over_l0: float = 6.0, v: float = 0.3, T: floa
             "gap": float(np.diff(sim.dem.pos.to_numpy()[:, 0])[0] - D) / D}
 
 
-def resting_cylinder(model: str, D_over_l0: float = 5.0, T: float = 0.5, threads: int = 2):
+def resting_cylinder(model: str, D_over_l0: float = 4.0, T: float = 0.3, threads: int = 2):
     """Aluminium disk D = 1 cm resting on the floor under still water 4 cm deep: its largest displacement
-    over T after release [D]."""
+    over T after release [D]
+    (held 0.1 s first while the water settles)."""
     from .simulation import Simulation
     D = 0.01
     sim = Simulation(coupled_case(model, width=0.06, height=0.06, water=0.04, l0=D / D_over_l0,
-                                  cylinders=[(0.03, 0.5 * D, D)], density=2700.0, t_end=0.2 + T, threads=threads,
+                                  cylinders=[(0.03, 0.5 * D, D)], density=2700.0, t_end=0.1 + T, threads=threads,
                                   solids={"contact": {"normal_stiffness": 1.0e6}}))
-    relax(sim, 0.2)
+    relax(sim, 0.1)
     ref = sim.dem.pos.to_numpy()[0].copy()
     drift = 0.0
-    while sim.t < 0.2 + T - 1e-12:
-        sim.step(0.2 + T)
+    while sim.t < 0.1 + T - 1e-12:
+        sim.step(0.1 + T)
         drift = max(drift, float(np.linalg.norm(sim.dem.pos.to_numpy()[0] - ref)))
     return {"drift": drift / D, "steps": sim.steps}

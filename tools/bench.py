@@ -5,6 +5,8 @@
     python tools/bench.py --quick              # ~5k and ~9k particles only
     python tools/bench.py --sizes 9000 --schemes cmps-hs --solvers pcg
     python tools/bench.py --dem                # DEM part (tools/bench_dem.py)
+    python tools/bench.py --coupled            # Zhang dam break with cylinders: each coupling model and
+                                               # the same water without cylinders, at l0 = 2.5 and 1.25 mm
 
 Each configuration runs in its own process (clean peak memory, no JIT cache effects between runs):
 the dam break of cases/dam_break.yaml with the particle spacing chosen for the requested total number
@@ -100,6 +102,46 @@ def worker(cfg: dict) -> dict:
             "sim_time_at_end": sim.t, "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
 
 
+def worker_coupled(cfg: dict) -> dict:
+    """cases/dam_break_cylinders.yaml at cfg['spacing'] with cfg['model'] ('none': the same water, no cylinders,
+    no gate contact): ms per step split into fluid, coupling and DEM, and the coupling's share."""
+    import taichi as ti
+    import yaml
+
+    from taichi_mps.config import case_from_dict
+    from taichi_mps.simulation import Simulation
+
+    data = yaml.safe_load((ROOT / "cases" / "dam_break_cylinders.yaml").read_text())
+    data["domain"]["particle_spacing"] = cfg["spacing"]
+    data["backend"]["threads"] = cfg["threads"]
+    if cfg["model"] == "none":
+        data.pop("solids"); data.pop("coupling")
+    else:
+        data["coupling"]["model"] = cfg["model"]
+    sim = Simulation(case_from_dict(data))
+    for _ in range(cfg["warmup"]):
+        sim.step()
+    ti.sync()
+    sim.timing = True
+    for k in sim.phase_time:
+        sim.phase_time[k] = 0.0
+    n = cfg["steps"]
+    t0 = time.perf_counter()
+    for _ in range(n):
+        sim.step()
+    ti.sync()
+    wall = time.perf_counter() - t0
+    ph = {k: v / n * 1e3 for k, v in sim.phase_time.items()}
+    fluid = sum(v for k, v in ph.items() if k not in ("coupling", "dem"))
+    N = sim.ps.n
+    return {**cfg, "particles": N, "fluid_particles": sim.num_fluid, "solid_particles": getattr(sim, "num_solid", 0),
+            "ms_per_step": wall / n * 1e3, "particle_steps_per_s": N * n / wall, "fluid_ms": fluid,
+            "coupling_ms": ph["coupling"], "dem_ms": ph["dem"],
+            "coupling_share_of_fluid_step": ph["coupling"] / fluid if fluid else 0.0,
+            "dem_substeps_per_step": (sim.dem.substeps_done / sim.steps) if sim.dem is not None else 0,
+            "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
+
+
 def run_config(cfg: dict) -> dict:
     out = subprocess.run([sys.executable, __file__, "--worker", json.dumps(cfg)], capture_output=True, text=True)
     for line in out.stdout.splitlines()[::-1]:
@@ -148,10 +190,33 @@ def main():
     ap.add_argument("--quick", action="store_true", help="sizes 5000 and 9000, pcg only")
     ap.add_argument("--max-direct", type=int, default=20000, help="skip the direct solver above this size")
     ap.add_argument("--dem", action="store_true", help="run the DEM benchmark instead")
+    ap.add_argument("--coupled", action="store_true", help="run the coupled benchmark (Zhang case) instead")
     ap.add_argument("--json", default=str(ROOT / "out" / "bench.json"))
     args = ap.parse_args()
     if args.worker:
-        print(json.dumps(worker(json.loads(args.worker))))
+        cfg = json.loads(args.worker)
+        print(json.dumps(worker_coupled(cfg) if "model" in cfg else worker(cfg)))
+        return
+    if args.coupled:
+        rows = []
+        print(f"{'l0 mm':>6} {'model':>15} {'N':>6} {'solid':>5} {'ms/step':>8} {'p-steps/s':>10} {'fluid ms':>8} "
+              f"{'coupl ms':>8} {'DEM ms':>7} {'coupl/fluid':>11} {'DEM sub':>7}", flush=True)
+        for spacing in (0.0025, 0.00125):
+            for model in ("none", "two_fluid", "overlap_single", "overlap_mixed"):
+                r = run_config({"spacing": spacing, "model": model, "threads": args.threads,
+                                "steps": args.steps, "warmup": args.warmup})
+                rows.append(r)
+                if "error" in r:
+                    print(f"{spacing * 1e3:>6.2f} {model:>15} ERROR {r['error']}", flush=True)
+                    continue
+                print(f"{spacing * 1e3:>6.2f} {model:>15} {r['particles']:>6} {r['solid_particles']:>5} "
+                      f"{r['ms_per_step']:>8.2f} {r['particle_steps_per_s']:>10.0f} {r['fluid_ms']:>8.2f} "
+                      f"{r['coupling_ms']:>8.2f} {r['dem_ms']:>7.2f} {100 * r['coupling_share_of_fluid_step']:>10.1f}% "
+                      f"{r['dem_substeps_per_step']:>7.0f}", flush=True)
+        out = Path(args.json).with_name("bench_coupled.json")
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(json.dumps({"rows": rows}, indent=2))
+        print(f"wrote {out}")
         return
     if args.dem:
         sys.path.insert(0, str(ROOT / "tools"))
