@@ -31,4 +31,5 @@ gates:
 gravity: [0.0, -9.81]
 time: {end: 0.5, courant: 0.2, dt_max: 1.0e-3}
 output: {dir: out/dam_break_cylinders, interval: 0.01, vtu: true,
-         frames: {enabled: true, size: [960, 640], color_by: velocity}}
+         frames: {enabled: true, size: [960, 640], color_by: velocity,
+                  view: [-0.015, 0.275, -0.015, 0.28]}}   # fixed view: the lifted gate leaves it
