@@ -302,3 +302,26 @@ def resting_cylinder(model: str, D_over_l0: float = 4.0, T: float = 0.3, threads
         sim.step(0.1 + T)
         drift = max(drift, float(np.linalg.norm(sim.dem.pos.to_numpy()[0] - ref)))
     return {"drift": drift / D, "steps": sim.steps}
+
+
+def zhang_groups(model: str, l0: float = 0.0025, threads: int = 2, times=(0.1, 0.3, 0.5)) -> dict:
+    """cases/dam_break_cylinders.yaml with ``model`` at spacing l0: at each time the cylinder groups along
+    x (taichi_mps.analysis.clusters: a surface gap wider than D starts a group) and the counts at the left
+    (wall gap <= 3 D) and right (<= 2 D) walls."""
+    from pathlib import Path
+
+    from .analysis import clusters, wall_counts
+    from .config import load_case
+    from .simulation import Simulation
+
+    case = load_case(Path(__file__).resolve().parents[1] / "cases" / "dam_break_cylinders.yaml",
+                     [f"domain.particle_spacing={l0}", f"coupling.model={model}", f"backend.threads={threads}"])
+    sim = Simulation(case)
+    W, D = case.domain.tank.width, case.solids.cylinders[0].stack.diameter
+    out = {}
+    for t in times:
+        sim.advance_to(t)
+        x = sim.dem.pos.to_numpy()[:, 0]
+        left, right = wall_counts(x, W, D)
+        out[t] = {"groups": clusters(x, D), "left": left, "right": right}
+    return out

@@ -296,3 +296,18 @@ def test_settling_cylinder_drag(model):
     assert coarse["landed"] and fine["landed"], summary
     assert 0.0 < coarse["C_D"] - fine["C_D"] < 0.25 * fine["C_D"], summary
     assert 0.9 <= fine["C_D"] <= 1.6, summary
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("model", MODEL_PARAMS)
+def test_zhang_dam_break_groups(model):
+    """Zhang et al. (2009) dam break with 33 cylinders (cases/dam_break_cylinders.yaml) at D/l0 = 4: the
+    seed paper reports that the cylinders split into groups by 0.3 s and that at 0.5 s some have reached the
+    right wall while others stay at the left wall. Checks: at least two groups at 0.3 s (a surface gap wider
+    than D starts a group), and at 0.5 s at least one cylinder within 2 D of the right wall and one within
+    3 D of the left wall. Measured at D/l0 = 4: groups at 0.3 s [30, 1, 2] / [31, 1, 1] / [31, 1, 1], right
+    wall 2 / 2 / 2, left wall 15 / 8 / 11 (two_fluid / overlap_single / overlap_mixed)."""
+    r = v.zhang_groups(model, l0=0.0025)
+    assert r[0.1]["groups"] == [33]          # still one stack behind the lifting gate
+    assert len(r[0.3]["groups"]) >= 2, r
+    assert r[0.5]["right"] >= 1 and r[0.5]["left"] >= 1, r
