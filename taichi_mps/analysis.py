@@ -1,0 +1,280 @@
+"""Measurable figures of a finished run, read from its output folder (no Taichi, no simulation).
+
+Plain functions on numpy arrays and a small :class:`RunData` holder:
+
+- :func:`clusters`: groups of cylinders along x. The cylinders are sorted by their centre x; the gap
+  between neighbours' surfaces along x is ``x[i+1] - x[i] - (r[i] + r[i+1])`` [m]; a gap wider than one
+  diameter D starts a new group. Returns the group sizes, left to right.
+- :func:`wall_counts`: the number of cylinders near each side wall. The *wall gap* of a cylinder is the
+  distance from its surface to the wall's inner face along x: ``x - R`` for the left wall (face x = 0)
+  and ``W - x - R`` for the right wall (face x = W, the tank width). A cylinder counts as *at the right
+  wall* when its wall gap is at most 2 D and *at the left wall* when it is at most 3 D.
+- :func:`load_run`: diagnostics.csv, cylinders.csv, config.resolved.yaml and run_info.json of a run;
+  tank width W and diameter D come from config.resolved.yaml.
+- :func:`figures`: the figures at given times (nearest output time, "n/a" when the run has no output
+  within half an output interval of it): groups, wall counts, water front x (diagnostics front_x) and
+  the cylinders' centre of mass (diagnostics dem_com_x / dem_com_y).
+
+All lengths in metres, times in seconds.
+"""
+from __future__ import annotations
+
+import csv
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Optional, Sequence
+
+import numpy as np
+
+SNAPSHOT_TIMES = (0.1, 0.3, 0.5)
+RIGHT_WALL_D = 2.0     # at the right wall: wall gap <= 2 D
+LEFT_WALL_D = 3.0      # at the left wall: wall gap <= 3 D
+
+
+class RunDataError(Exception):
+    """The folder is not a readable taichi-mps run (the message names the folder and the problem)."""
+
+
+# ---------------------------------------------------------------------------------------------
+# Pure functions
+# ---------------------------------------------------------------------------------------------
+def clusters(x, diameter: float, radii=None) -> list[int]:
+    """Group sizes (left to right) of cylinders at centre x [m]: sorted by x, a surface gap along x wider
+    than one ``diameter`` between neighbours starts a new group. ``radii`` default to diameter / 2."""
+    x = np.asarray(x, dtype=np.float64).ravel()
+    if x.size == 0:
+        return []
+    r = np.full(x.shape, 0.5 * diameter) if radii is None else np.asarray(radii, dtype=np.float64).ravel()
+    order = np.argsort(x, kind="stable")
+    xs, rs = x[order], r[order]
+    gaps = xs[1:] - xs[:-1] - (rs[1:] + rs[:-1])
+    starts = np.concatenate([[0], np.nonzero(gaps > diameter)[0] + 1, [x.size]])
+    return [int(n) for n in np.diff(starts)]
+
+
+def wall_gaps(x, width: float, radius: float) -> tuple[np.ndarray, np.ndarray]:
+    """(left, right) wall gaps [m]: surface to the inner wall face along x (x - R, W - x - R)."""
+    x = np.asarray(x, dtype=np.float64)
+    return x - radius, width - x - radius
+
+
+def wall_counts(x, width: float, diameter: float, right_d: float = RIGHT_WALL_D,
+                left_d: float = LEFT_WALL_D) -> tuple[int, int]:
+    """(left, right): cylinders whose wall gap is <= ``left_d`` D at the left wall, <= ``right_d`` D at
+    the right wall."""
+    left, right = wall_gaps(x, width, 0.5 * diameter)
+    return int(np.count_nonzero(left <= left_d * diameter)), int(np.count_nonzero(right <= right_d * diameter))
+
+
+def nearest_index(times, t: float, tolerance: float) -> Optional[int]:
+    """Index of the time in ``times`` nearest to ``t``, or None when none lies within ``tolerance``."""
+    times = np.asarray(times, dtype=np.float64)
+    if times.size == 0:
+        return None
+    i = int(np.argmin(np.abs(times - t)))
+    return i if abs(times[i] - t) <= tolerance else None
+
+
+# ---------------------------------------------------------------------------------------------
+# Reading a run folder
+# ---------------------------------------------------------------------------------------------
+def read_csv_columns(path) -> dict[str, np.ndarray]:
+    """A numeric CSV with a header line as {column: float array}."""
+    path = Path(path)
+    try:
+        with open(path, newline="", encoding="utf-8") as f:
+            rows = list(csv.reader(f))
+    except (OSError, UnicodeDecodeError) as exc:
+        raise RunDataError(f"{path}: cannot read it ({exc})") from None
+    if not rows:
+        raise RunDataError(f"{path}: empty (no header line)")
+    header = [h.strip() for h in rows[0]]
+    body = [r for r in rows[1:] if r]
+    try:
+        data = np.array([[float(v) for v in r] for r in body], dtype=np.float64).reshape(len(body), len(header))
+    except ValueError as exc:
+        raise RunDataError(f"{path}: not a numeric table with {len(header)} columns ({exc})") from None
+    return {h: data[:, j] for j, h in enumerate(header)}
+
+
+@dataclass
+class RunData:
+    path: Path
+    name: str                     # folder name + coupling model, e.g. "wet (overlap_mixed)"
+    model: Optional[str]          # coupling.model, None without coupling
+    config: dict
+    run_info: dict
+    diagnostics: dict             # column -> array over output times
+    cylinders: Optional[dict]     # column -> array (rows: id, t), None without solids
+    width: float                  # tank width W [m]
+    diameter: Optional[float]     # cylinder diameter D [m] (the largest when several)
+    interval: float               # output.interval [s]
+    cyl_times: np.ndarray = field(default_factory=lambda: np.zeros(0))
+
+    @property
+    def has_fluid(self) -> bool:
+        return self.config.get("fluid") is not None
+
+    def cylinder_x(self, t: float) -> Optional[tuple[float, np.ndarray]]:
+        """(output time, centre x of every cylinder sorted by id) nearest to ``t``, or None."""
+        if self.cylinders is None:
+            return None
+        i = nearest_index(self.cyl_times, t, 0.5 * self.interval + 1e-9)
+        if i is None:
+            return None
+        tt = self.cyl_times[i]
+        sel = np.abs(self.cylinders["t"] - tt) <= 1e-12 * max(1.0, abs(tt))
+        ids = self.cylinders["id"][sel]
+        return float(tt), self.cylinders["x"][sel][np.argsort(ids, kind="stable")]
+
+    def diag_at(self, column: str, t: float) -> Optional[float]:
+        d = self.diagnostics
+        if column not in d:
+            return None
+        i = nearest_index(d["t"], t, 0.5 * self.interval + 1e-9)
+        if i is None or not math.isfinite(d[column][i]):
+            return None
+        return float(d[column][i])
+
+    def groups_over_time(self) -> tuple[np.ndarray, np.ndarray]:
+        """(output times, number of groups at each)."""
+        if self.cylinders is None:
+            return np.zeros(0), np.zeros(0, dtype=int)
+        n = [len(clusters(self.cylinder_x(t)[1], self.diameter)) for t in self.cyl_times]
+        return self.cyl_times.copy(), np.array(n, dtype=int)
+
+    def wall_counts_over_time(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(output times, left-wall counts, right-wall counts)."""
+        if self.cylinders is None:
+            z = np.zeros(0, dtype=int)
+            return np.zeros(0), z, z
+        lr = np.array([wall_counts(self.cylinder_x(t)[1], self.width, self.diameter) for t in self.cyl_times],
+                      dtype=int).reshape(-1, 2)
+        return self.cyl_times.copy(), lr[:, 0], lr[:, 1]
+
+
+def _diameters(config: dict) -> list[float]:
+    solids = config.get("solids") or {}
+    out = []
+    for entry in solids.get("cylinders") or []:
+        if not isinstance(entry, dict):
+            continue
+        stack = entry.get("stack")
+        if entry.get("diameter") is not None:
+            out.append(float(entry["diameter"]))
+        elif isinstance(stack, dict) and stack.get("diameter") is not None:
+            out.append(float(stack["diameter"]))
+    return out
+
+
+def load_run(run_dir) -> RunData:
+    """Read a run folder; raises :class:`RunDataError` naming the folder and what is missing."""
+    import yaml
+
+    run = Path(run_dir)
+    if not run.exists():
+        raise RunDataError(f"{run}: no such folder")
+    if not run.is_dir():
+        raise RunDataError(f"{run}: not a folder")
+    info_path, cfg_path, diag_path = run / "run_info.json", run / "config.resolved.yaml", run / "diagnostics.csv"
+    if not info_path.is_file() or not cfg_path.is_file():
+        raise RunDataError(f"{run}: not a taichi-mps run folder (no run_info.json / config.resolved.yaml)")
+    try:
+        info = json.loads(info_path.read_text(encoding="utf-8"))
+        config = yaml.safe_load(cfg_path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, ValueError, yaml.YAMLError) as exc:
+        raise RunDataError(f"{run}: cannot read run_info.json / config.resolved.yaml ({exc})") from None
+    if not isinstance(config, dict) or not isinstance(info, dict):
+        raise RunDataError(f"{run}: config.resolved.yaml / run_info.json do not hold a mapping")
+    if not diag_path.is_file():
+        raise RunDataError(f"{run}: no output (diagnostics.csv missing)")
+    diag = read_csv_columns(diag_path)
+    if "t" not in diag or diag["t"].size == 0:
+        raise RunDataError(f"{run}: no output (diagnostics.csv has no rows)")
+    try:
+        width = float(config["domain"]["tank"]["width"])
+        interval = float(config["output"]["interval"])
+    except (KeyError, TypeError, ValueError):
+        raise RunDataError(f"{cfg_path}: no domain.tank.width / output.interval") from None
+    cyl = None
+    diameter = None
+    cyl_times = np.zeros(0)
+    if config.get("solids") is not None:
+        diams = _diameters(config)
+        if not diams:
+            raise RunDataError(f"{cfg_path}: solids without a cylinder diameter")
+        diameter = max(diams)
+        cyl_path = run / "cylinders.csv"
+        if not cyl_path.is_file():
+            raise RunDataError(f"{run}: a run with solids but no cylinders.csv")
+        cyl = read_csv_columns(cyl_path)
+        for col in ("id", "t", "x", "y"):
+            if col not in cyl:
+                raise RunDataError(f"{cyl_path}: no column {col!r}")
+        cyl_times = np.unique(cyl["t"])
+    coupling = config.get("coupling") or {}
+    model = coupling.get("model") if config.get("fluid") is not None and config.get("solids") is not None else None
+    name = run.resolve().name + (f" ({model})" if model else "")
+    return RunData(path=run, name=name, model=model, config=config, run_info=info, diagnostics=diag,
+                   cylinders=cyl, width=width, diameter=diameter, interval=interval, cyl_times=cyl_times)
+
+
+def figures(run: RunData, times: Sequence[float] = SNAPSHOT_TIMES) -> dict:
+    """The figures at ``times`` (nearest output time within half an output interval, else None):
+    {t: {"t_out", "groups" (list of sizes), "n_groups", "left_wall", "right_wall", "front_x",
+    "com_x", "com_y"}}."""
+    out = {}
+    for t in times:
+        row = {"t_out": None, "groups": None, "n_groups": None, "left_wall": None, "right_wall": None,
+               "front_x": run.diag_at("front_x", t), "com_x": run.diag_at("dem_com_x", t),
+               "com_y": run.diag_at("dem_com_y", t)}
+        i = nearest_index(run.diagnostics["t"], t, 0.5 * run.interval + 1e-9)
+        if i is not None:
+            row["t_out"] = float(run.diagnostics["t"][i])
+        cx = run.cylinder_x(t)
+        if cx is not None:
+            row["t_out"], x = cx
+            g = clusters(x, run.diameter)
+            row["groups"], row["n_groups"] = g, len(g)
+            row["left_wall"], row["right_wall"] = wall_counts(x, run.width, run.diameter)
+        out[t] = row
+    return out
+
+
+def front_against_martin_moyce(run: RunData, T_max: float = 3.5, delays=np.arange(0.0, 0.5, 0.01)) -> Optional[dict]:
+    """For a dam break (one fluid block against the left wall, no solids): the front Z = (front_x + l0/2)/a
+    against Martin & Moyce (1952) at T = t sqrt(2 g / a) <= T_max, a = the block's width. Returns
+    {"rms_raw", "rms_delay", "delay_T"} (RMS of the relative error, raw and after the start delay dT in
+    ``delays`` (T units) that minimises it, as in tests/test_mps.py), or None when not applicable."""
+    from .validation import read_martin_moyce, rms_rel
+
+    cfg = run.config
+    fluid = cfg.get("fluid") or {}
+    blocks = fluid.get("blocks") or []
+    if cfg.get("solids") is not None or len(blocks) != 1 or "front_x" not in run.diagnostics:
+        return None
+    x0, x1 = (float(v) for v in blocks[0]["x"])
+    a = x1 - x0
+    if abs(x0) > 1e-12 or a <= 0:
+        return None
+    g = math.hypot(*[float(v) for v in cfg.get("gravity", [0.0, -9.81])])
+    l0 = float(cfg["domain"]["particle_spacing"])
+    d = run.diagnostics
+    ok = np.isfinite(d["front_x"])
+    Ts = d["t"][ok] * math.sqrt(2 * g / a)
+    Zs = (d["front_x"][ok] + 0.5 * l0) / a
+    T, Zref = read_martin_moyce()
+    keep = T <= min(T_max, Ts.max() if Ts.size else 0.0)
+    if Ts.size < 2 or not np.any(keep):
+        return None
+    T, Zref = T[keep], Zref[keep]
+    raw = rms_rel(np.interp(T, Ts, Zs), Zref)
+    errs = [rms_rel(np.interp(T - s, Ts, Zs, left=1.0), Zref) for s in delays]
+    k = int(np.argmin(errs))
+    return {"rms_raw": raw, "rms_delay": float(errs[k]), "delay_T": float(delays[k])}
+
+
+__all__ = ["clusters", "wall_gaps", "wall_counts", "nearest_index", "read_csv_columns", "RunData", "RunDataError",
+           "load_run", "figures", "front_against_martin_moyce", "SNAPSHOT_TIMES", "RIGHT_WALL_D", "LEFT_WALL_D"]
