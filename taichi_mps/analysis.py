@@ -102,7 +102,7 @@ def read_csv_columns(path) -> dict[str, np.ndarray]:
 @dataclass
 class RunData:
     path: Path
-    name: str                     # folder name + coupling model, e.g. "wet (overlap_mixed)"
+    name: str                     # folder name + coupling model, e.g. "wet (overlap_mixed)", "dry (DEM only)"
     model: Optional[str]          # coupling.model, None without coupling
     config: dict
     run_info: dict
@@ -216,7 +216,12 @@ def load_run(run_dir) -> RunData:
         cyl_times = np.unique(cyl["t"])
     coupling = config.get("coupling") or {}
     model = coupling.get("model") if config.get("fluid") is not None and config.get("solids") is not None else None
-    name = run.resolve().name + (f" ({model})" if model else "")
+    if model:
+        name = f"{run.resolve().name} ({model})"
+    elif config.get("fluid") is None:
+        name = f"{run.resolve().name} (DEM only)"
+    else:
+        name = f"{run.resolve().name} (no cylinders)"
     return RunData(path=run, name=name, model=model, config=config, run_info=info, diagnostics=diag,
                    cylinders=cyl, width=width, diameter=diameter, interval=interval, cyl_times=cyl_times)
 

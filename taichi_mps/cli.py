@@ -1,4 +1,5 @@
-"""Command line: ``taichi-mps run CASE.yaml``, ``taichi-mps validate CASE.yaml``, ``taichi-mps frames RUN_DIR``.
+"""Command line: ``taichi-mps run CASE.yaml``, ``taichi-mps validate CASE.yaml``, ``taichi-mps frames RUN_DIR``,
+``taichi-mps report RUN_DIR ... -o REPORT_DIR``.
 
 Exit codes: 0 done, 1 the run failed (diverged), 2 bad input (case, override, checkpoint, output folder),
 3 the output could not be written (permissions, disk full), 130 interrupted.
@@ -30,6 +31,12 @@ def _parser() -> argparse.ArgumentParser:
     val = sub.add_parser("validate", parents=[common], help="check a case without running it")
     val.add_argument("--print", action="store_true", help="print the resolved case")
     _add_frames_parser(sub)
+    rep = sub.add_parser("report", help="figures, plots and a table comparing finished runs")
+    rep.add_argument("run_dirs", nargs="+", metavar="RUN_DIR", help="output folders of runs")
+    rep.add_argument("-o", "--output", required=True, metavar="REPORT_DIR", help="folder for report.md and PNGs")
+    rep.add_argument("--color-by", default="velocity", choices=["velocity", "pressure", "number_density"],
+                     help="field that colours the liquid in snapshots.png (default velocity)")
+    rep.add_argument("--times", default="0.1,0.3,0.5", help="snapshot times [s], comma-separated (default 0.1,0.3,0.5)")
     return p
 
 
@@ -67,6 +74,9 @@ def _main(argv: list[str] | None = None) -> int:
     if args.command == "frames":
         from .io.frames import main as frames_main
         return frames_main(args)
+    if args.command == "report":
+        from .io.report import main as report_main
+        return report_main(args)
     overrides = list(args.overrides)
     if args.arch:
         overrides.append(f"backend.arch={args.arch}")

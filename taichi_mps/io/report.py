@@ -1,0 +1,475 @@
+"""``taichi-mps report RUN_DIR [RUN_DIR ...] -o REPORT_DIR``: figures, plots and a table comparing runs.
+
+Reads each run's output folder (diagnostics.csv, cylinders.csv, config.resolved.yaml, run_info.json and
+the VTU series; nothing is simulated) and writes into REPORT_DIR:
+
+- ``snapshots.png``: runs as columns, the snapshot times (default 0.1, 0.3, 0.5 s) as rows; liquid
+  particles coloured by a field (colour bar with unit), cylinders as filled disks with a radius line at
+  the body's angle, the tank walls in grey; the nearest output time within half an output interval, else
+  the cell says "n/a";
+- ``cylinder_x_hist.png``, ``groups.png``, ``wall_counts.png``, ``front.png``, ``com.png``, ``energy.png``,
+  ``ppe_iterations.png``: matplotlib (Agg) plots, one line per run;
+- ``report.md``: the table of figures (one column per run) and the definitions behind them.
+
+The figures are those of :mod:`taichi_mps.analysis`. Bad input (a missing folder, a folder that is not a
+run, a run without output) stops everything before the first file is written: exit 2 with a message that
+names the folder. Every file is written atomically.
+"""
+from __future__ import annotations
+
+import math
+import sys
+from pathlib import Path
+from typing import Optional, Sequence
+
+import numpy as np
+
+from ..analysis import (LEFT_WALL_D, RIGHT_WALL_D, SNAPSHOT_TIMES, RunData, RunDataError, clusters, figures,
+                        load_run, nearest_index)
+from .output import atomic_path, atomic_write_text
+
+DPI = 100
+CELL_W = 3.6          # snapshot cell width [in]
+COLOR_BY = ("velocity", "pressure", "number_density")
+FIELD_LABEL = {"velocity": "velocity magnitude [m/s]", "pressure": "pressure [Pa]",
+               "number_density": "number density n/n0 [-]"}
+CYL_FACE, CYL_EDGE = "#f28e2b", "#5a2d00"
+WALL_GREY = "#b0b0b0"
+PLOTS = ("snapshots.png", "cylinder_x_hist.png", "groups.png", "wall_counts.png", "front.png", "com.png",
+         "energy.png", "ppe_iterations.png")
+
+
+class ReportError(Exception):
+    """Bad input for ``taichi-mps report``: the message names the folder and the problem."""
+
+
+# ---------------------------------------------------------------------------------------------
+# Input
+# ---------------------------------------------------------------------------------------------
+def load_runs(run_dirs: Sequence) -> list[RunData]:
+    """Load every run first (all problems reported together); names made unique."""
+    runs, problems = [], []
+    for d in run_dirs:
+        try:
+            runs.append(load_run(d))
+        except RunDataError as exc:
+            problems.append(str(exc))
+    if problems:
+        raise ReportError("; ".join(problems))
+    if not runs:
+        raise ReportError("no run folder given")
+    seen: dict[str, int] = {}
+    for k, r in enumerate(runs):
+        # one colour and marker per run in every plot; markers shrink with k so equal curves stay visible
+        r.style = {"color": f"C{k % 10}", "marker": "osD^v<>p*h"[k % 10], "ms": max(7.5 - 1.5 * k, 3.0)}
+        if r.name in seen:
+            seen[r.name] += 1
+            r.name = f"{r.name} #{seen[r.name]}"
+        else:
+            seen[r.name] = 1
+    return runs
+
+
+def _series_at(run: RunData, name: str, t: float) -> Optional[tuple[float, Path]]:
+    from .output import VtuSeries
+
+    path = run.path / name
+    if not path.is_file():
+        return None
+    try:
+        files = VtuSeries(path).files
+    except ValueError as exc:
+        raise ReportError(str(exc)) from None
+    i = nearest_index([f["time"] for f in files], t, 0.5 * run.interval + 1e-9)
+    if i is None:
+        return None
+    return files[i]["time"], run.path / files[i]["name"]
+
+
+def _read_vtu(path: Path):
+    import meshio
+
+    if not path.is_file():
+        raise ReportError(f"{path}: listed in the VTU series but missing")
+    try:
+        return meshio.read(path)
+    except Exception as exc:  # meshio raises many kinds
+        raise ReportError(f"{path}: cannot read it as VTU ({type(exc).__name__}: {exc})") from None
+
+
+def _fluid_top(cfg: dict) -> float:
+    blocks = (cfg.get("fluid") or {}).get("blocks") or []
+    return max([float(b["y"][1]) for b in blocks] or [0.1])
+
+
+def _vrange(runs: list[RunData], color_by: str) -> tuple[float, float]:
+    from .render import default_vrange
+
+    wet = [r for r in runs if r.has_fluid]
+    if not wet:
+        return (0.0, 1.0)
+    cfg = wet[0].config
+    g = math.hypot(*[float(v) for v in cfg.get("gravity", [0.0, -9.81])])
+    top = max(_fluid_top(r.config) for r in wet)
+    return default_vrange(color_by, float(cfg["fluid"].get("density", 1000.0)), g, top)
+
+
+# ---------------------------------------------------------------------------------------------
+# Snapshot grid
+# ---------------------------------------------------------------------------------------------
+def snapshot_layout(n_runs: int, n_times: int, aspect: float) -> tuple[float, float]:
+    """Figure size [in] of the snapshot grid: cells CELL_W wide, ``aspect`` = view height / width, plus
+    room for titles (top), row labels (left) and the colour bar (right)."""
+    return (0.9 + CELL_W * n_runs + 1.1, 1.0 + (CELL_W * aspect + 0.3) * n_times)
+
+
+def _view(runs: list[RunData]) -> tuple[float, float, float, float]:
+    x1 = max(r.width for r in runs)
+    wall = max(float(r.config["domain"]["particle_spacing"]) * (int(r.config["domain"].get("wall_layers", 2)) +
+                                                                int(r.config["domain"].get("dummy_layers", 2)))
+               for r in runs)
+    top = max(max(_fluid_top(r.config) if r.has_fluid else 0.0, 0.02) for r in runs)
+    for r in runs:
+        if r.cylinders is not None and r.cylinders["y"].size:
+            top = max(top, float(r.cylinders["y"].max()) + r.diameter)
+    height = min(max(float(r.config["domain"]["tank"]["height"]) for r in runs), 1.25 * top)
+    return (-wall - 0.003, x1 + wall + 0.003, -wall - 0.003, height)
+
+
+def _draw_tank(ax, run: RunData, view) -> None:
+    from matplotlib.patches import Rectangle
+
+    d = run.config["domain"]
+    l0 = float(d["particle_spacing"])
+    th = l0 * (int(d.get("wall_layers", 2)) + int(d.get("dummy_layers", 2)))
+    H = float(d["tank"]["height"])
+    W = run.width
+    for x, y, w, h in ((-th, -th, th, H + th), (W, -th, th, H + th), (-th, -th, W + 2 * th, th)):
+        ax.add_patch(Rectangle((x, y), w, h, facecolor=WALL_GREY, edgecolor="none", zorder=1))
+
+
+def _draw_cell(ax, run: RunData, t: float, color_by: str, norm, cmap, view) -> Optional[float]:
+    """Draw ``run`` at the output time nearest ``t``; returns that time or None (cell marked n/a)."""
+    from matplotlib.collections import EllipseCollection, LineCollection
+
+    ax.set_xlim(view[0], view[1])
+    ax.set_ylim(view[2], view[3])
+    ax.set_aspect("equal")
+    ax.tick_params(labelsize=7)
+    part = _series_at(run, "particles.vtu.series", t) if run.has_fluid else None
+    cyl = _series_at(run, "cylinders.vtu.series", t) if run.cylinders is not None else None
+    if (run.has_fluid and part is None) or (run.cylinders is not None and cyl is None):
+        last = float(run.diagnostics["t"].max())
+        ax.text(0.5, 0.5, f"n/a\n(no output at t = {t:g} s;\nthe run ends at {last:g} s)", ha="center",
+                va="center", transform=ax.transAxes, fontsize=10, color="#444444")
+        ax.set_facecolor("#f2f2f2")
+        return None
+    _draw_tank(ax, run, view)
+    t_out = None
+    if part is not None:
+        t_out, path = part
+        m = _read_vtu(path)
+        types = np.asarray(m.point_data["type"]).ravel()
+        fluid = types == 0
+        xy = np.asarray(m.points)[fluid, :2]
+        if color_by == "velocity":
+            vals = np.linalg.norm(np.asarray(m.point_data["velocity"])[fluid, :2], axis=1)
+        else:
+            vals = np.asarray(m.point_data[color_by]).ravel()[fluid]
+        l0 = float(run.config["domain"]["particle_spacing"])
+        w = np.full(xy.shape[0], l0)
+        ec = EllipseCollection(w, w, np.zeros_like(w), units="xy", offsets=xy, offset_transform=ax.transData,
+                               cmap=cmap, norm=norm, zorder=2, linewidths=0)
+        ec.set_array(vals)
+        ax.add_collection(ec)
+    if cyl is not None:
+        t_out, path = cyl
+        m = _read_vtu(path)
+        xy = np.asarray(m.points)[:, :2]
+        r = np.asarray(m.point_data["radius"]).ravel()
+        ang = np.asarray(m.point_data.get("angle", np.zeros(len(r)))).ravel()
+        ec = EllipseCollection(2 * r, 2 * r, np.zeros_like(r), units="xy", offsets=xy,
+                               offset_transform=ax.transData, facecolors=CYL_FACE, edgecolors=CYL_EDGE,
+                               linewidths=0.6, zorder=3)
+        ax.add_collection(ec)
+        ends = xy + r[:, None] * np.stack([np.cos(ang), np.sin(ang)], axis=1)
+        ax.add_collection(LineCollection(np.stack([xy, ends], axis=1), colors=CYL_EDGE, linewidths=0.6, zorder=4))
+    if t_out is None:
+        t_out = float(run.diagnostics["t"][nearest_index(run.diagnostics["t"], t, 0.5 * run.interval + 1e-9)])
+    ax.text(0.02, 0.97, f"t = {t_out:.3f} s", transform=ax.transAxes, ha="left", va="top", fontsize=8,
+            bbox=dict(facecolor="white", edgecolor="none", alpha=0.8, pad=1.5), zorder=5)
+    return t_out
+
+
+def plot_snapshots(runs: list[RunData], times: Sequence[float], color_by: str, path: Path) -> tuple[int, int]:
+    import matplotlib.pyplot as plt
+    from matplotlib.colors import Normalize
+
+    view = _view(runs)
+    aspect = (view[3] - view[2]) / (view[1] - view[0])
+    size = snapshot_layout(len(runs), len(times), aspect)
+    fig = plt.figure(figsize=size, dpi=DPI)
+    W, H = size
+    left, right_pad, top, bottom = 0.9 / W, 1.1 / W, 0.5 / H, 0.5 / H
+    gs = fig.add_gridspec(len(times), len(runs), left=left, right=1 - right_pad, top=1 - top, bottom=bottom,
+                          wspace=0.12, hspace=0.3 / (CELL_W * aspect))
+    vmin, vmax = _vrange(runs, color_by)
+    norm, cmap = Normalize(vmin, vmax), plt.get_cmap("viridis")
+    axes = []
+    for i, t in enumerate(times):
+        for j, run in enumerate(runs):
+            ax = fig.add_subplot(gs[i, j])
+            axes.append(ax)
+            _draw_cell(ax, run, t, color_by, norm, cmap, view)
+            if i == 0:
+                ax.set_title(run.name, fontsize=9)
+            if j == 0:
+                ax.set_ylabel(f"t = {t:g} s\ny [m]", fontsize=9)
+            if i == len(times) - 1:
+                ax.set_xlabel("x [m]", fontsize=8)
+    if any(r.has_fluid for r in runs):
+        sm = plt.cm.ScalarMappable(norm=norm, cmap=cmap)
+        cax = fig.add_axes([1 - right_pad + 0.25 / W, bottom + 0.1 * (1 - top - bottom), 0.18 / W,
+                            0.8 * (1 - top - bottom)])
+        cb = fig.colorbar(sm, cax=cax, extend="max")
+        cb.set_label("liquid: " + FIELD_LABEL[color_by], fontsize=9)
+        cb.ax.tick_params(labelsize=8)
+    fig.suptitle("Snapshots (orange disks: cylinders; grey: tank walls)", fontsize=10, y=1 - 0.12 / H)
+    _save(fig, path)
+    return int(round(W * DPI)), int(round(H * DPI))
+
+
+# ---------------------------------------------------------------------------------------------
+# Plots over time
+# ---------------------------------------------------------------------------------------------
+def _save(fig, path: Path) -> None:
+    import matplotlib.pyplot as plt
+
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, format="png", dpi=DPI)
+    plt.close(fig)
+
+
+def _no_data(ax, what: str) -> None:
+    ax.text(0.5, 0.5, what, ha="center", va="center", transform=ax.transAxes, color="#666666")
+
+
+def _lines(path: Path, title: str, panels: list[tuple[str, list[tuple[RunData, np.ndarray, np.ndarray]]]],
+           none_msg: str, step: bool = False) -> None:
+    import matplotlib.pyplot as plt
+
+    fig, axs = plt.subplots(len(panels), 1, figsize=(7.0, 2.6 * len(panels) + 0.6), dpi=DPI, squeeze=False,
+                            sharex=True)
+    for ax, (ylabel, series) in zip(axs[:, 0], panels):
+        drawn = False
+        for run, t, y in series:
+            if t.size:
+                st = run.style
+                if step:   # integer counts at output times: markers, so overlapping runs stay visible
+                    ax.plot(t, y, marker=st["marker"], ms=st["ms"], mfc="none", lw=1.0, color=st["color"],
+                            label=run.name)
+                    ax.yaxis.get_major_locator().set_params(integer=True)
+                else:
+                    ax.plot(t, y, label=run.name, lw=1.3, color=st["color"])
+                drawn = True
+        if not drawn:
+            _no_data(ax, none_msg)
+        else:
+            ax.legend(fontsize=8)
+        ax.set_ylabel(ylabel)
+        ax.grid(alpha=0.3)
+    axs[-1, 0].set_xlabel("t [s]")
+    fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    _save(fig, path)
+
+
+def _diag(run: RunData, col: str, solved: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """(t, column) where finite; ``solved``: only rows after a step (steps > 0; the initial row has no solve)."""
+    d = run.diagnostics
+    if col not in d:
+        return np.zeros(0), np.zeros(0)
+    ok = np.isfinite(d[col])
+    if solved and "steps" in d:
+        ok &= d["steps"] > 0
+    return d["t"][ok], d[col][ok]
+
+
+def plot_histograms(runs: list[RunData], times: Sequence[float], path: Path) -> None:
+    import matplotlib.pyplot as plt
+
+    fig, axs = plt.subplots(len(times), 1, figsize=(7.0, 2.3 * len(times) + 0.6), dpi=DPI, squeeze=False,
+                            sharex=True)
+    W = max(r.width for r in runs)
+    D = min([r.diameter for r in runs if r.diameter] or [W / 26])
+    bins = np.arange(0.0, W + D, D)
+    for ax, t in zip(axs[:, 0], times):
+        drawn = False
+        for run in runs:
+            cx = run.cylinder_x(t)
+            if cx is None:
+                continue
+            ax.hist(cx[1], bins=bins, histtype="step", lw=1.5, color=run.style["color"],
+                    label=f"{run.name} (t = {cx[0]:.3f} s)")
+            drawn = True
+        if drawn:
+            ax.legend(fontsize=8)
+        else:
+            _no_data(ax, f"n/a: no run has cylinder output at t = {t:g} s")
+        ax.set_ylabel(f"cylinders\nat t = {t:g} s")
+        ax.yaxis.get_major_locator().set_params(integer=True)
+        ax.set_xlim(0, W)
+        ax.grid(alpha=0.3)
+    axs[-1, 0].set_xlabel(f"cylinder centre x [m] (bins of one diameter, D = {D:g} m; tank 0..{W:g} m)")
+    fig.suptitle("Cylinder positions along x", fontsize=10)
+    fig.tight_layout()
+    _save(fig, path)
+
+
+def write_plots(runs: list[RunData], times: Sequence[float], color_by: str, out: Path) -> dict:
+    import matplotlib
+
+    matplotlib.use("Agg", force=True)
+    sizes = {"snapshots.png": plot_snapshots(runs, times, color_by, out / "snapshots.png")}
+    plot_histograms(runs, times, out / "cylinder_x_hist.png")
+    solid = [r for r in runs if r.cylinders is not None]
+    _lines(out / "groups.png", "Groups of cylinders along x (a surface gap > 1 D starts a new group)",
+           [("groups [-]", [(r, *r.groups_over_time()) for r in solid])], "no run with cylinders", step=True)
+    wc = [(r, r.wall_counts_over_time()) for r in solid]
+    _lines(out / "wall_counts.png", "Cylinders near the side walls (wall gap = surface to the inner wall face)",
+           [(f"right wall\n(gap <= {RIGHT_WALL_D:g} D)", [(r, c[0], c[2]) for r, c in wc]),
+            (f"left wall\n(gap <= {LEFT_WALL_D:g} D)", [(r, c[0], c[1]) for r, c in wc])],
+           "no run with cylinders", step=True)
+    _lines(out / "front.png", "Water front (furthest liquid particle near the floor)",
+           [("front x [m]", [(r, *_diag(r, "front_x")) for r in runs if r.has_fluid])], "no run with liquid")
+    _lines(out / "com.png", "Centre of mass of the cylinders",
+           [("x [m]", [(r, *_diag(r, "dem_com_x")) for r in solid]),
+            ("y [m]", [(r, *_diag(r, "dem_com_y")) for r in solid])], "no run with cylinders")
+    _lines(out / "energy.png", "Kinetic energy per unit depth",
+           [("liquid [J/m]", [(r, *_diag(r, "kinetic_energy")) for r in runs if r.has_fluid]),
+            ("cylinders [J/m]", [(r, *_diag(r, "dem_kinetic_energy")) for r in solid])], "no data")
+    _lines(out / "ppe_iterations.png", "Pressure solve: iterations at each output time",
+           [("PPE iterations [-]", [(r, *_diag(r, "ppe_iterations", solved=True)) for r in runs if r.has_fluid])],
+           "no run with liquid")
+    return sizes
+
+
+# ---------------------------------------------------------------------------------------------
+# report.md
+# ---------------------------------------------------------------------------------------------
+def _fmt(v, spec: str = ".4f") -> str:
+    return "n/a" if v is None else format(v, spec)
+
+
+def table_rows(runs: list[RunData], times: Sequence[float]) -> list[tuple[str, list[str]]]:
+    """(label, one cell per run) rows of the report table."""
+    figs = [figures(r, times) for r in runs]
+    rows = [("folder", [f"`{r.path}`" for r in runs]),
+            ("coupling model", [r.model or ("none (no liquid)" if not r.has_fluid else "none (no cylinders)")
+                                for r in runs]),
+            ("case", [str(r.config.get("name", "")) for r in runs]),
+            ("l0 [m]", [format(float(r.config["domain"]["particle_spacing"]), "g") for r in runs]),
+            ("scheme", [str((r.config.get("mps") or {}).get("scheme", "")) if r.has_fluid else "-" for r in runs]),
+            ("cylinders", [str(int(r.run_info.get("cylinders", 0))) for r in runs]),
+            ("last output t [s]", [format(float(r.diagnostics["t"].max()), ".4g") for r in runs]),
+            ("wall time of the time loop [s]",
+             [_fmt(float(r.diagnostics["wall_time"].max()) if "wall_time" in r.diagnostics else None, ".1f")
+              for r in runs])]
+    for t in times:
+        rows.append((f"output time used for {t:g} s [s]", [_fmt(f[t]["t_out"], ".4g") for f in figs]))
+    for t in times:
+        rows.append((f"groups at {t:g} s (sizes, left to right)",
+                     [("n/a" if f[t]["groups"] is None else f"{f[t]['n_groups']} ({', '.join(map(str, f[t]['groups']))})")
+                      for f in figs]))
+    for t in times:
+        rows.append((f"at the right wall (gap <= {RIGHT_WALL_D:g} D) at {t:g} s",
+                     [_fmt(f[t]["right_wall"], "d") for f in figs]))
+    for t in times:
+        rows.append((f"at the left wall (gap <= {LEFT_WALL_D:g} D) at {t:g} s",
+                     [_fmt(f[t]["left_wall"], "d") for f in figs]))
+    for t in times:
+        rows.append((f"water front x at {t:g} s [m]", [_fmt(f[t]["front_x"]) for f in figs]))
+    for t in times:
+        rows.append((f"cylinders' centre of mass x, y at {t:g} s [m]",
+                     ["n/a" if f[t]["com_x"] is None else f"{f[t]['com_x']:.4f}, {f[t]['com_y']:.4f}" for f in figs]))
+    return rows
+
+
+def write_markdown(runs: list[RunData], times: Sequence[float], color_by: str, path: Path) -> str:
+    rows = table_rows(runs, times)
+    lines = ["# taichi-mps report", "",
+             "Runs: " + ", ".join(f"**{r.name}**" for r in runs) + ".", "",
+             f"| figure | {' | '.join(r.name for r in runs)} |",
+             "| --- |" + " --- |" * len(runs)]
+    lines += [f"| {label} | {' | '.join(cells)} |" for label, cells in rows]
+    lines += ["",
+              "Definitions (lengths in m, times in s; W = tank width, D = cylinder diameter, R = D/2, from "
+              "config.resolved.yaml):", "",
+              "- Each figure is taken at the output time nearest to the named time; \"n/a\" when the run has no "
+              "output within half an output interval of it (or no liquid / no cylinders for that figure).",
+              "- **Groups**: the cylinders sorted by centre x; a gap between neighbours' surfaces along x "
+              "(x[i+1] - x[i] - D) wider than one D starts a new group. Sizes are listed left to right.",
+              f"- **Wall gap**: distance from a cylinder's surface to the wall's inner face along x: x - R (left "
+              f"wall, face x = 0), W - x - R (right wall, face x = W). At the right wall: gap <= {RIGHT_WALL_D:g} D; "
+              f"at the left wall: gap <= {LEFT_WALL_D:g} D.",
+              "- **Water front**: diagnostics.csv `front_x`, the centre x of the furthest liquid particle near "
+              "the floor.",
+              "- **Centre of mass**: diagnostics.csv `dem_com_x`, `dem_com_y` of the cylinders.", "",
+              "Plots:", "",
+              f"- `snapshots.png`: runs as columns, times as rows; liquid coloured by {FIELD_LABEL[color_by]}",
+              "- `cylinder_x_hist.png`: cylinder centre x histograms (bins of one D) at the snapshot times",
+              "- `groups.png`, `wall_counts.png`: groups and wall counts over time",
+              "- `front.png`, `com.png`: water front and the cylinders' centre of mass over time",
+              "- `energy.png`: kinetic energy of the liquid (`kinetic_energy`) and of the cylinders "
+              "(`dem_kinetic_energy`) [J/m]",
+              "- `ppe_iterations.png`: pressure-solver iterations at each output time", "",
+              "![snapshots](snapshots.png)", ""]
+    text = "\n".join(lines)
+    atomic_write_text(path, text)
+    return text
+
+
+def build_report(run_dirs: Sequence, out_dir, times: Sequence[float] = SNAPSHOT_TIMES,
+                 color_by: str = "velocity") -> list[Path]:
+    """Write the report of ``run_dirs`` into ``out_dir``; returns the written files. Raises
+    :class:`ReportError` before writing anything on bad input."""
+    if color_by not in COLOR_BY:
+        raise ReportError(f"--color-by {color_by!r}: expected one of {', '.join(COLOR_BY)}")
+    times = [float(t) for t in times]
+    if not times or any(not math.isfinite(t) or t < 0 for t in times):
+        raise ReportError(f"--times {times}: expected one or more times >= 0 [s]")
+    runs = load_runs(run_dirs)
+    out = Path(out_dir)
+    if out.exists() and not out.is_dir():
+        raise ReportError(f"{out}: exists and is not a folder")
+    for r in runs:
+        if out.resolve() == r.path.resolve():
+            raise ReportError(f"{out}: the report folder must not be a run folder")
+    try:
+        import matplotlib  # noqa: F401
+    except ImportError:
+        raise ReportError("matplotlib is not installed (pip install matplotlib)") from None
+    out.mkdir(parents=True, exist_ok=True)
+    write_plots(runs, times, color_by, out)
+    write_markdown(runs, times, color_by, out / "report.md")
+    return [out / p for p in PLOTS] + [out / "report.md"]
+
+
+def main(args) -> int:
+    """The ``report`` subcommand (``args`` from the CLI parser)."""
+    try:
+        times = [float(t) for t in str(args.times).split(",") if t.strip()]
+    except ValueError:
+        print(f"taichi-mps report: --times {args.times!r}: expected comma-separated times in s, e.g. 0.1,0.3,0.5",
+              file=sys.stderr)
+        return 2
+    try:
+        files = build_report(args.run_dirs, args.output, times, args.color_by)
+    except ReportError as exc:
+        print(f"taichi-mps report: {exc}", file=sys.stderr)
+        return 2
+    print(f"report: {len(files)} files in {args.output} (report.md, {len(files) - 1} PNG)")
+    return 0
+
+
+__all__ = ["build_report", "ReportError", "main", "table_rows", "snapshot_layout", "PLOTS", "DPI"]
