@@ -1,0 +1,498 @@
+"""Parameter sweep: run a grid of cases, one process per case, on dask.distributed; resumable.
+
+    python tools/sweep.py GRID.yaml [--workers N] [--scheduler tcp://HOST:8786] [-o OUT] [--retry-failed]
+
+GRID.yaml (paths relative to the grid file)::
+
+    base: ../cases/dam_break_cylinders.yaml    # the case every run starts from
+    out: ../out/sweep_small                    # default for -o
+    set: [time.end=0.5, output.frames.enabled=false]   # overrides for every case
+    axes:                                      # the grid is the product of the axes, in this order
+      l0: [0.0025, 0.002]                      # known axes: l0, scheme, model, tolerance, precision, stiffness
+      model: [two_fluid, overlap_mixed]
+      relax: {key: mps.relaxation, values: [0.2, 0.1]}      # any other key
+      combo: [[mps.scheme=standard, mps.source=hs], [mps.scheme=cmps-hs]]   # lists of --set overrides
+    metrics: {times: [0.1, 0.3, 0.5], compare_time: 0.3}   # cylinder figures; finest-run comparison time
+    timeout: 3600                              # per case [s]
+
+Each case is a subprocess ``python -m taichi_mps run BASE -o OUT/runs/<case> --no-progress --set ...``
+(Taichi is initialised inside it), submitted to a ``dask.distributed.LocalCluster`` (``--workers`` worker
+processes, one thread each) or to the scheduler named by ``--scheduler`` (its workers must see the same
+paths and Python). When a case ends, its record ``OUT/records/<case>.json`` is written atomically by the
+worker and the table ``OUT/results.csv`` / ``OUT/results.parquet`` is rebuilt; at the end ``OUT/pareto.png``.
+
+Resuming: a case whose record says ``done`` and whose run folder holds that run (same run id) with its final
+checkpoint at ``time.end`` is not run again. A failed case keeps its record (exit code, the last lines of
+stderr) and is not rerun unless ``--retry-failed``; a case that was interrupted (the sweep killed) has no
+record and runs again from the start (``--overwrite`` of its own folder: wall times stay comparable).
+
+Exit codes: 0 every case done, 1 some case failed, 2 bad grid file or options, 130 interrupted.
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import io
+import itertools
+import json
+import math
+import os
+import re
+import signal
+import sys
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+if str(REPO) not in sys.path:
+    sys.path.insert(0, str(REPO))
+
+KNOWN_AXES = {"l0": "domain.particle_spacing", "scheme": "mps.scheme", "model": "coupling.model",
+              "tolerance": "mps.pressure_solver.tolerance", "precision": "backend.precision",
+              "stiffness": "solids.contact.normal_stiffness"}
+STDERR_LINES = 20
+# fixed leading columns of the results table (metrics follow)
+COLUMNS = ["case", "status", "exit_code", "error", "run_id", "l0", "scheme", "model", "tolerance", "precision",
+           "stiffness", "t_end", "t_reached", "particles", "steps", "wall_s", "loop_wall_s", "particle_steps_per_s",
+           "peak_rss_mb", "ppe_iterations_mean", "front_rms_raw", "front_rms_delay", "front_delay_T",
+           "x_rms_vs_finest_m", "x_rms_vs_finest_D", "finest_case", "error_metric", "overrides"]
+
+
+class GridError(Exception):
+    """Bad grid file or options: the message names the key."""
+
+
+# ---------------------------------------------------------------------------------------------
+# Grid
+# ---------------------------------------------------------------------------------------------
+def _label(value) -> str:
+    s = format(value, "g") if isinstance(value, float) else str(value)
+    return re.sub(r"[^A-Za-z0-9.+-]+", "_", s)[:40]
+
+
+def load_grid(path) -> dict:
+    """Read and check GRID.yaml; returns {base, out, set, axes: [(name, [(label, [overrides])])], metrics,
+    timeout}."""
+    import yaml
+
+    path = Path(path)
+    if not path.is_file():
+        raise GridError(f"{path}: no such grid file")
+    try:
+        doc = yaml.safe_load(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, yaml.YAMLError) as exc:
+        raise GridError(f"{path}: cannot read it as YAML ({exc})") from None
+    if not isinstance(doc, dict):
+        raise GridError(f"{path}: expected a mapping with base, axes, ...")
+    unknown = set(doc) - {"base", "out", "set", "axes", "metrics", "timeout", "name"}
+    if unknown:
+        raise GridError(f"{path}: unknown keys {sorted(unknown)} (expected base, out, set, axes, metrics, timeout)")
+    if "base" not in doc:
+        raise GridError(f"{path}: base: missing (the case file every run starts from)")
+    base = (path.parent / str(doc["base"])).resolve()
+    if not base.is_file():
+        raise GridError(f"{path}: base: {base} does not exist")
+    common = doc.get("set") or []
+    if not isinstance(common, list) or not all(isinstance(s, str) and "=" in s for s in common):
+        raise GridError(f"{path}: set: expected a list of KEY=VALUE strings")
+    axes_doc = doc.get("axes") or {}
+    if not isinstance(axes_doc, dict) or not axes_doc:
+        raise GridError(f"{path}: axes: expected a mapping of axis name -> list of values")
+    axes = []
+    for name, spec in axes_doc.items():
+        key = KNOWN_AXES.get(name)
+        values = spec
+        if isinstance(spec, dict):
+            key, values = spec.get("key"), spec.get("values")
+            if not isinstance(key, str) or not isinstance(values, list):
+                raise GridError(f"{path}: axes.{name}: expected {{key: KEY, values: [...]}}")
+        if not isinstance(values, list) or not values:
+            raise GridError(f"{path}: axes.{name}: expected a non-empty list")
+        items = []
+        for k, v in enumerate(values):
+            if isinstance(v, list):   # a list of --set overrides
+                if not all(isinstance(s, str) and "=" in s for s in v):
+                    raise GridError(f"{path}: axes.{name}[{k}]: expected a list of KEY=VALUE strings")
+                items.append((f"{k}", list(v)))
+            elif isinstance(v, str) and "=" in v and key is None:
+                items.append((f"{k}", [v]))
+            else:
+                if key is None:
+                    raise GridError(f"{path}: axes.{name}: not a known axis ({', '.join(KNOWN_AXES)}); give "
+                                    f"{{key: KEY, values: [...]}} or lists of KEY=VALUE overrides")
+                items.append((_label(v), [f"{key}={v}"]))
+        if len({lab for lab, _ in items}) != len(items):
+            raise GridError(f"{path}: axes.{name}: repeated values")
+        axes.append((str(name), items))
+    metrics = doc.get("metrics") or {}
+    times = [float(t) for t in metrics.get("times", [0.1, 0.3, 0.5])]
+    compare = float(metrics.get("compare_time", 0.3))
+    out = doc.get("out")
+    return {"path": path, "base": base, "set": list(common), "axes": axes, "times": times, "compare_time": compare,
+            "timeout": float(doc.get("timeout", 3600)),
+            "out": (path.parent / str(out)).resolve() if out else None}
+
+
+def cases(grid: dict, out: Path) -> list[dict]:
+    specs = []
+    for combo in itertools.product(*[items for _, items in grid["axes"]]):
+        labels = {name: lab for (name, _), (lab, _) in zip(grid["axes"], combo)}
+        cid = "_".join(f"{n}={lab}" for n, lab in labels.items())
+        overrides = list(grid["set"]) + [o for _, ovs in combo for o in ovs]
+        specs.append({"case": cid, "axes": labels, "overrides": overrides, "base": str(grid["base"]),
+                      "run_dir": str(out / "runs" / cid), "record": str(out / "records" / f"{cid}.json"),
+                      "log": str(out / "logs" / cid), "times": grid["times"], "compare_time": grid["compare_time"],
+                      "timeout": grid["timeout"], "repo": str(REPO), "python": sys.executable})
+    return specs
+
+
+# ---------------------------------------------------------------------------------------------
+# One case (runs on a dask worker)
+# ---------------------------------------------------------------------------------------------
+def _set_pdeathsig():
+    """The child gets SIGTERM when the worker that started it dies (Linux), so a killed sweep leaves no
+    orphan run behind (the run saves a checkpoint on SIGTERM and stops)."""
+    try:
+        import ctypes
+
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)   # PR_SET_PDEATHSIG
+    except Exception:
+        pass
+
+
+def run_case(spec: dict) -> dict:
+    """Run one case as a subprocess, measure it, write its record atomically; returns the record."""
+    import subprocess
+
+    if spec["repo"] not in sys.path:
+        sys.path.insert(0, spec["repo"])
+    from taichi_mps.io.output import atomic_write_text
+
+    run_dir, log = Path(spec["run_dir"]), Path(spec["log"])
+    run_dir.parent.mkdir(parents=True, exist_ok=True)
+    log.parent.mkdir(parents=True, exist_ok=True)
+    Path(spec["record"]).parent.mkdir(parents=True, exist_ok=True)
+    cmd = [spec["python"], "-m", "taichi_mps", "run", spec["base"], "-o", str(run_dir), "--no-progress", "--overwrite"]
+    for o in spec["overrides"]:
+        cmd += ["--set", o]
+    env = dict(os.environ, TI_SKIP_VERSION_CHECK="ON",
+               PYTHONPATH=spec["repo"] + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    rec = {"case": spec["case"], **{f"axis_{k}": v for k, v in spec["axes"].items()},
+           "overrides": " ".join(spec["overrides"]), "command": cmd}
+    t0 = time.perf_counter()
+    with open(f"{log}.out", "wb") as fout, open(f"{log}.err", "wb") as ferr:
+        proc = subprocess.Popen(cmd, stdout=fout, stderr=ferr, env=env, cwd=spec["repo"], preexec_fn=_set_pdeathsig)
+        timed_out = False
+        deadline = t0 + spec["timeout"]
+        while True:   # os.wait4: the rusage of this child alone (peak RSS), not of every child so far
+            pid, status, usage = os.wait4(proc.pid, os.WNOHANG)
+            if pid:
+                break
+            if time.perf_counter() > deadline and not timed_out:
+                timed_out = True
+                proc.terminate()
+                deadline += 30
+            elif timed_out and time.perf_counter() > deadline:
+                proc.kill()
+            time.sleep(0.05)
+        proc.returncode = os.waitstatus_to_exitcode(status)
+    rec["wall_s"] = time.perf_counter() - t0
+    rec["peak_rss_mb"] = usage.ru_maxrss / 1024.0   # kB on Linux
+    rec["exit_code"] = proc.returncode
+    try:
+        rec.update(measure(run_dir, spec["times"]))
+    except Exception as exc:   # a failed run may leave no readable output
+        rec.setdefault("measure_error", f"{type(exc).__name__}: {exc}")
+    if proc.returncode == 0 and "measure_error" not in rec and rec.get("finished"):
+        rec["status"], rec["error"] = "done", ""
+    else:
+        tail = Path(f"{log}.err").read_text(errors="replace").splitlines()[-STDERR_LINES:]
+        why = "timeout" if timed_out else f"exit code {proc.returncode}"
+        if proc.returncode == 0 and not rec.get("finished"):
+            why = "exit code 0 but the run did not reach time.end"
+        rec["status"] = "failed"
+        rec["error"] = f"{why}; " + " | ".join(tail) + (f" | {rec['measure_error']}" if "measure_error" in rec else "")
+    atomic_write_text(spec["record"], json.dumps(rec, indent=1, default=float) + "\n")
+    return rec
+
+
+def measure(run_dir: Path, times) -> dict:
+    """Figures of a run folder: configuration, cost and error metrics (see the module docstring)."""
+    import numpy as np
+    from taichi_mps.analysis import clusters, figures, front_against_martin_moyce, load_run
+
+    r = load_run(run_dir)
+    c, d = r.config, r.diagnostics
+    out = {"run_id": r.run_info.get("run_id"), "l0": float(c["domain"]["particle_spacing"]),
+           "scheme": (c.get("mps") or {}).get("scheme") if r.has_fluid else None, "model": r.model,
+           "tolerance": ((c.get("mps") or {}).get("pressure_solver") or {}).get("tolerance") if r.has_fluid else None,
+           "precision": (c.get("backend") or {}).get("precision"),
+           "stiffness": ((c.get("solids") or {}).get("contact") or {}).get("normal_stiffness"),
+           "t_end": float(c["time"]["end"]), "t_reached": float(d["t"].max()), "steps": int(d["steps"].max()),
+           "loop_wall_s": float(d["wall_time"].max()), "diameter": r.diameter}
+    particles = int(r.run_info.get("fluid_particles") or 0) or int(r.run_info.get("cylinders") or 0)
+    out["particles"] = particles
+    # steps/s from the first output after t = 0 on: the first interval holds Taichi's compilation
+    k = 1 if d["t"].size > 2 else 0
+    dsteps, dwall = d["steps"][-1] - d["steps"][k], d["wall_time"][-1] - d["wall_time"][k]
+    out["particle_steps_per_s"] = particles * dsteps / dwall if dwall > 0 and dsteps > 0 else None
+    if "ppe_iterations" in d and np.any(d["steps"] > 0):
+        out["ppe_iterations_mean"] = float(np.mean(d["ppe_iterations"][d["steps"] > 0]))
+    latest = run_dir / "checkpoints" / "latest.txt"
+    out["finished"] = bool(out["t_reached"] >= out["t_end"] - 1e-9 and latest.is_file()
+                           and (run_dir / "checkpoints" / latest.read_text().strip()).is_file())
+    mm = front_against_martin_moyce(r)
+    if mm is not None:
+        out["front_rms_raw"], out["front_rms_delay"], out["front_delay_T"] = (
+            mm["rms_raw"], mm["rms_delay"], mm["delay_T"])
+    if r.cylinders is not None:
+        for t, f in figures(r, times).items():
+            out[f"groups_{t:g}s"] = f["n_groups"]
+            out[f"group_sizes_{t:g}s"] = None if f["groups"] is None else " ".join(map(str, f["groups"]))
+            out[f"right_wall_{t:g}s"] = f["right_wall"]
+            out[f"left_wall_{t:g}s"] = f["left_wall"]
+        out["sorted_x"] = {f"{t:g}": (None if r.cylinder_x(t) is None else sorted(r.cylinder_x(t)[1].tolist()))
+                           for t in sorted(set(times) | {0.0})}
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+# Records -> table
+# ---------------------------------------------------------------------------------------------
+def read_record(path: Path):
+    try:
+        return json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return None
+
+
+def is_finished(rec, spec: dict) -> bool:
+    """A record 'done' whose run folder still holds that run, finished at time.end."""
+    if not rec or rec.get("status") != "done":
+        return False
+    run_dir = Path(spec["run_dir"])
+    info = read_record(run_dir / "run_info.json")
+    latest = run_dir / "checkpoints" / "latest.txt"
+    return bool(info and info.get("run_id") == rec.get("run_id") and latest.is_file()
+                and (run_dir / "checkpoints" / latest.read_text().strip()).is_file())
+
+
+def _finest_comparison(rows: list[dict], compare_time: float) -> None:
+    """RMS of the sorted cylinder x at ``compare_time`` against the finest run (smallest l0) of the same
+    model with the other axes equal (or, when there is none, of the same model)."""
+    key = f"{compare_time:g}"
+    have = [r for r in rows if r.get("status") == "done" and (r.get("sorted_x") or {}).get(key)]
+    for r in have:
+        others = {k: v for k, v in r.items() if k.startswith("axis_") and k != "axis_l0"}
+        same = [q for q in have if q.get("model") == r.get("model")
+                and all(q.get(k) == v for k, v in others.items())] or \
+               [q for q in have if q.get("model") == r.get("model")]
+        finest = min(same, key=lambda q: (q["l0"], q["case"]))
+        a, b = r["sorted_x"][key], finest["sorted_x"][key]
+        if len(a) != len(b):
+            continue
+        rms = math.sqrt(sum((x - y) ** 2 for x, y in zip(a, b)) / len(a))
+        r["x_rms_vs_finest_m"], r["finest_case"] = rms, finest["case"]
+        if r.get("diameter"):
+            r["x_rms_vs_finest_D"] = rms / r["diameter"]
+
+
+def build_table(specs: list[dict], compare_time: float) -> list[dict]:
+    rows = []
+    for s in specs:
+        rec = read_record(Path(s["record"]))
+        rows.append(dict(rec) if rec else {"case": s["case"], "status": "pending",
+                                           **{f"axis_{k}": v for k, v in s["axes"].items()},
+                                           "overrides": " ".join(s["overrides"])})
+    _finest_comparison(rows, compare_time)
+    for r in rows:   # one error number per configuration for the Pareto figure
+        r["error_metric"] = r.get("front_rms_delay", r.get("x_rms_vs_finest_D"))
+    return rows
+
+
+def table_columns(rows: list[dict]) -> list[str]:
+    extra = sorted({k for r in rows for k in r} - set(COLUMNS) - {"sorted_x", "command", "finished", "diameter",
+                                                                 "measure_error"})
+    return COLUMNS + extra
+
+
+def write_table(rows: list[dict], out: Path) -> None:
+    """results.csv and results.parquet (pyarrow), both atomically."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+    from taichi_mps.io.output import atomic_path, atomic_write_text
+
+    cols = table_columns(rows)
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(cols)
+    for r in rows:
+        w.writerow(["" if r.get(c) is None else r.get(c) for c in cols])
+    atomic_write_text(out / "results.csv", buf.getvalue())
+    data = {}
+    for c in cols:
+        vals = [r.get(c) for r in rows]
+        kinds = {type(v) for v in vals if v is not None}
+        if kinds <= {int, bool} and kinds:
+            data[c] = pa.array(vals, pa.int64())
+        elif kinds <= {int, float} and kinds:
+            data[c] = pa.array([None if v is None else float(v) for v in vals], pa.float64())
+        else:
+            data[c] = pa.array([None if v is None else str(v) for v in vals], pa.string())
+    with atomic_path(out / "results.parquet") as tmp:
+        pq.write_table(pa.table(data), tmp)
+
+
+def pareto_front(points: list[tuple[float, float]]) -> list[int]:
+    """Indices of the non-dominated points (less wall time and less error), sorted by wall time."""
+    order = sorted(range(len(points)), key=lambda i: (points[i][0], points[i][1]))
+    front, best = [], math.inf
+    for i in order:
+        if points[i][1] < best:
+            front.append(i)
+            best = points[i][1]
+    return front
+
+
+def plot_pareto(rows: list[dict], path: Path) -> bool:
+    """Error against wall time, one point per finished configuration; the Pareto front joined."""
+    import matplotlib
+
+    matplotlib.use("Agg", force=True)
+    import matplotlib.pyplot as plt
+    from taichi_mps.io.output import atomic_path
+
+    pts = [r for r in rows if r.get("status") == "done" and r.get("error_metric") is not None and r.get("wall_s")]
+    fig, ax = plt.subplots(figsize=(7.5, 5.0), dpi=100)
+    if not pts:
+        ax.text(0.5, 0.5, "no finished case with an error metric", ha="center", va="center", transform=ax.transAxes)
+    else:
+        models = sorted({str(r.get("model")) for r in pts})
+        schemes = sorted({str(r.get("scheme")) for r in pts})
+        markers = "os^Dv<>p"
+        for r in pts:
+            ax.scatter(r["wall_s"], r["error_metric"], color=f"C{models.index(str(r.get('model'))) % 10}",
+                       marker=markers[schemes.index(str(r.get("scheme"))) % len(markers)], s=40, zorder=3)
+            ax.annotate(f"l0={r['l0'] * 1e3:.3g} mm", (r["wall_s"], r["error_metric"]), fontsize=6,
+                        xytext=(3, 3), textcoords="offset points")
+        front = pareto_front([(r["wall_s"], r["error_metric"]) for r in pts])
+        ax.plot([pts[i]["wall_s"] for i in front], [pts[i]["error_metric"] for i in front], "k--", lw=0.8,
+                label="Pareto front", zorder=2)
+        for k, m in enumerate(models):
+            ax.scatter([], [], color=f"C{k % 10}", marker="o", label=f"model {m}")
+        for k, s in enumerate(schemes):
+            ax.scatter([], [], color="grey", marker=markers[k % len(markers)], label=f"scheme {s}")
+        ax.set_xscale("log")
+        ax.legend(fontsize=7)
+    dam = any(r.get("front_rms_delay") is not None for r in pts)
+    ax.set_xlabel("wall time of the case [s] (subprocess, Taichi start-up and compilation included)")
+    ax.set_ylabel("front RMS error vs Martin & Moyce (delay fitted) [-]" if dam else
+                  "RMS of sorted cylinder x vs the finest run of the model [D]")
+    ax.set_title("Error against cost per configuration", fontsize=10)
+    ax.grid(alpha=0.3, which="both")
+    fig.tight_layout()
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, format="png")
+    plt.close(fig)
+    return bool(pts)
+
+
+# ---------------------------------------------------------------------------------------------
+# Driver
+# ---------------------------------------------------------------------------------------------
+def _terminate(signum, frame):
+    raise KeyboardInterrupt
+
+
+def sweep(grid_path, out=None, workers: int = 2, scheduler=None, retry_failed: bool = False, log=print) -> int:
+    grid = load_grid(grid_path)
+    out = Path(out) if out else grid["out"]
+    if out is None:
+        raise GridError(f"{grid_path}: no out: in the grid file and no -o")
+    if workers < 1:
+        raise GridError(f"--workers {workers}: expected >= 1")
+    specs = cases(grid, out)
+    for sub in ("runs", "records", "logs"):
+        (out / sub).mkdir(parents=True, exist_ok=True)
+    todo, skipped_failed = [], 0
+    for s in specs:
+        rec = read_record(Path(s["record"]))
+        if is_finished(rec, s):
+            continue
+        if rec and rec.get("status") == "failed" and not retry_failed:
+            skipped_failed += 1
+            continue
+        todo.append(s)
+    log(f"sweep {grid['path'].name}: {len(specs)} cases, {len(specs) - len(todo) - skipped_failed} done before, "
+        f"{skipped_failed} failed before (kept; --retry-failed reruns them), {len(todo)} to run -> {out}")
+    write_table(build_table(specs, grid["compare_time"]), out)
+    code = 0
+    if todo:
+        code = _run_all(todo, specs, grid, out, workers, scheduler, log)
+    rows = build_table(specs, grid["compare_time"])
+    write_table(rows, out)
+    plot_pareto(rows, out / "pareto.png")
+    failed = [r["case"] for r in rows if r.get("status") == "failed"]
+    log(f"done: {sum(r.get('status') == 'done' for r in rows)} done, {len(failed)} failed"
+        + (f" ({', '.join(failed)})" if failed else "") + f"; table {out / 'results.csv'}")
+    return code or (1 if failed else 0)
+
+
+def _run_all(todo, specs, grid, out, workers, scheduler, log) -> int:
+    from dask.distributed import Client, LocalCluster, as_completed
+
+    old = signal.signal(signal.SIGTERM, _terminate)
+    cluster = client = None
+    try:
+        if scheduler:
+            client = Client(scheduler, timeout=30)
+        else:
+            cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None)
+            client = Client(cluster)
+        futures = {client.submit(run_case, s, key=f"case-{s['case']}-{os.getpid()}-{time.time_ns()}", pure=False): s
+                   for s in todo}
+        for fut in as_completed(futures):
+            s = futures[fut]
+            try:
+                rec = fut.result()
+            except Exception as exc:   # the worker died or the task raised: record it, do not lose it
+                rec = {"case": s["case"], "status": "failed", **{f"axis_{k}": v for k, v in s["axes"].items()},
+                       "overrides": " ".join(s["overrides"]), "error": f"task failed: {type(exc).__name__}: {exc}"}
+                from taichi_mps.io.output import atomic_write_text
+                atomic_write_text(s["record"], json.dumps(rec, indent=1) + "\n")
+            log(f"  {rec['case']}: {rec['status']}"
+                + (f", {rec['wall_s']:.1f} s" if rec.get("wall_s") is not None else "")
+                + (f" ({rec['error'][:200]})" if rec["status"] != "done" else ""))
+            write_table(build_table(specs, grid["compare_time"]), out)
+        return 0
+    except KeyboardInterrupt:
+        log("sweep interrupted: finished cases are recorded; run the same command again to resume")
+        return 130
+    finally:
+        signal.signal(signal.SIGTERM, old)
+        if client is not None:
+            client.close()
+        if cluster is not None:
+            cluster.close()
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description="run a grid of taichi-mps cases on dask.distributed (resumable)")
+    p.add_argument("grid", help="GRID.yaml")
+    p.add_argument("-o", "--output", help="sweep folder (default: out: of the grid file)")
+    p.add_argument("--workers", type=int, default=2, help="LocalCluster worker processes (default 2)")
+    p.add_argument("--scheduler", help="address of a running dask scheduler, e.g. tcp://HOST:8786")
+    p.add_argument("--retry-failed", action="store_true", help="run failed cases again")
+    args = p.parse_args(argv)
+    try:
+        return sweep(args.grid, args.output, args.workers, args.scheduler, args.retry_failed)
+    except GridError as exc:
+        print(f"sweep: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("sweep: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
