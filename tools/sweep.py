@@ -433,7 +433,8 @@ def sweep(grid_path, out=None, workers: int = 2, scheduler=None, retry_failed: b
     write_table(rows, out)
     plot_pareto(rows, out / "pareto.png")
     failed = [r["case"] for r in rows if r.get("status") == "failed"]
-    log(f"done: {sum(r.get('status') == 'done' for r in rows)} done, {len(failed)} failed"
+    log(f"{'interrupted' if code == 130 else 'finished'}: {sum(r.get('status') == 'done' for r in rows)} done, "
+        f"{len(failed)} failed, {sum(r.get('status') == 'pending' for r in rows)} pending"
         + (f" ({', '.join(failed)})" if failed else "") + f"; table {out / 'results.csv'}")
     return code or (1 if failed else 0)
 
