@@ -211,3 +211,29 @@ def test_report_cli_subprocess(runs, tmp_path):
     assert table["figure"] == ["dry (DEM only)"]
     assert table["output time used for 0.12 s [s]"] == ["0.12"]
     assert json.loads((runs[1] / "run_info.json").read_text())["cylinders"] == 33
+
+
+def test_front_against_martin_moyce_finds_a_start_delay():
+    """A synthetic dam-break run whose front runs dT = 0.2 ahead of the Martin & Moyce curve (as the
+    simulations do: the experiment's gate starts it late): the raw RMS error is large, the fitted start
+    delay is 0.2 and the error after it is ~0."""
+    import math
+
+    from taichi_mps.analysis import RunData, front_against_martin_moyce
+    from taichi_mps.validation import read_martin_moyce
+
+    a, l0, g = 0.05715, 0.005715, 9.81
+    T, Z = read_martin_moyce()
+    Ts = np.linspace(0.0, 3.6, 200)
+    Zs = np.interp(Ts + 0.2, T, Z)
+    scale = math.sqrt(2 * g / a)
+    cfg = {"domain": {"particle_spacing": l0, "tank": {"width": 5 * a}}, "gravity": [0.0, -g],
+           "fluid": {"blocks": [{"x": [0.0, a], "y": [0.0, 2 * a]}]}, "output": {"interval": 0.001}}
+    run = RunData(path=Path("."), name="synthetic", model=None, config=cfg, run_info={},
+                  diagnostics={"t": Ts / scale, "front_x": Zs * a - 0.5 * l0}, cylinders=None, width=5 * a,
+                  diameter=None, interval=0.001)
+    m = front_against_martin_moyce(run)
+    assert m["delay_T"] == pytest.approx(0.2, abs=0.011)
+    assert m["rms_delay"] < 0.01 < 0.05 < m["rms_raw"]
+    cfg["solids"] = {"cylinders": []}          # not a plain dam break: no metric
+    assert front_against_martin_moyce(run) is None
