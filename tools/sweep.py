@@ -373,16 +373,23 @@ def plot_pareto(rows: list[dict], path: Path) -> bool:
         for r in pts:
             ax.scatter(r["wall_s"], r["error_metric"], color=f"C{models.index(str(r.get('model'))) % 10}",
                        marker=markers[schemes.index(str(r.get("scheme"))) % len(markers)], s=40, zorder=3)
-            ax.annotate(f"l0={r['l0'] * 1e3:.3g} mm", (r["wall_s"], r["error_metric"]), fontsize=6,
+            ax.annotate(f"l0 = {r['l0'] * 1e3:.3g} mm", (r["wall_s"], r["error_metric"]), fontsize=6,
                         xytext=(3, 3), textcoords="offset points")
         front = pareto_front([(r["wall_s"], r["error_metric"]) for r in pts])
         ax.plot([pts[i]["wall_s"] for i in front], [pts[i]["error_metric"] for i in front], "k--", lw=0.8,
-                label="Pareto front", zorder=2)
+                zorder=2)
+        ax.scatter([pts[i]["wall_s"] for i in front], [pts[i]["error_metric"] for i in front], s=130,
+                   facecolors="none", edgecolors="k", lw=0.8, zorder=2, label="Pareto front (not dominated)")
         for k, m in enumerate(models):
-            ax.scatter([], [], color=f"C{k % 10}", marker="o", label=f"model {m}")
+            ax.scatter([], [], color=f"C{k % 10}", marker="o",
+                       label=f"model {m}" if m != "None" else "no coupling model")
         for k, s in enumerate(schemes):
             ax.scatter([], [], color="grey", marker=markers[k % len(markers)], label=f"scheme {s}")
         ax.set_xscale("log")
+        from matplotlib.ticker import ScalarFormatter
+        ax.xaxis.set_major_formatter(ScalarFormatter())
+        ax.xaxis.set_minor_formatter(ScalarFormatter())
+        ax.tick_params(axis="x", which="minor", labelsize=7)
         ax.legend(fontsize=7)
     dam = any(r.get("front_rms_delay") is not None for r in pts)
     ax.set_xlabel("wall time of the case [s] (subprocess, Taichi start-up and compilation included)")
@@ -448,7 +455,7 @@ def _run_all(todo, specs, grid, out, workers, scheduler, log) -> int:
         if scheduler:
             client = Client(scheduler, timeout=30)
         else:
-            cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None)
+            cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=":0")
             client = Client(cluster)
         futures = {client.submit(run_case, s, key=f"case-{s['case']}-{os.getpid()}-{time.time_ns()}", pure=False): s
                    for s in todo}
