@@ -196,6 +196,12 @@ def test_report_bad_input_writes_nothing(runs, tmp_path, capsys):
     assert "no output (diagnostics.csv has no rows)" in capsys.readouterr().err
     assert main(["report", str(runs[1]), "-o", str(out), "--times", "0.1,abc"]) == 2
     assert "--times" in capsys.readouterr().err
+    # a VTU file listed in the series but gone: found before anything is written
+    broken = tmp_path / "broken"
+    shutil.copytree(runs[1], broken)
+    (broken / "vtu" / "cylinders_000005.vtu").unlink()           # t = 0.1 s
+    assert main(["report", str(broken), "-o", str(out)]) == 2
+    assert "cylinders_000005.vtu: listed in the VTU series but missing" in capsys.readouterr().err
     assert not out.exists()
 
 

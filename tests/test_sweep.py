@@ -81,6 +81,11 @@ def test_local_cluster_table(tmp_path):
     mtime = (out / "records" / "case=2.json").stat().st_mtime_ns
     assert sweep.sweep(grid, out, workers=1, log=lambda *a: None) == 1
     assert (out / "records" / "case=2.json").stat().st_mtime_ns == mtime
+    # a record made with other overrides (the grid file was edited) is stale: neither done nor failed
+    specs = sweep.cases(sweep.load_grid(grid), out)
+    assert sweep.read_record(Path(specs[0]["record"]), specs[0])["status"] == "done"
+    edited = dict(specs[0], overrides=specs[0]["overrides"] + ["time.end=0.03"])
+    assert sweep.read_record(Path(edited["record"]), edited) is None
 
 
 def test_killed_sweep_resumes(tmp_path):

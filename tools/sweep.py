@@ -259,11 +259,16 @@ def measure(run_dir: Path, times) -> dict:
 # ---------------------------------------------------------------------------------------------
 # Records -> table
 # ---------------------------------------------------------------------------------------------
-def read_record(path: Path):
+def read_record(path: Path, spec: dict | None = None):
+    """The record at ``path``; with ``spec``, None when it was made with other overrides (a stale record of
+    an edited grid file is neither done nor failed)."""
     try:
-        return json.loads(path.read_text(encoding="utf-8"))
+        rec = json.loads(path.read_text(encoding="utf-8"))
     except (OSError, ValueError):
         return None
+    if spec is not None and isinstance(rec, dict) and rec.get("overrides") != " ".join(spec["overrides"]):
+        return None
+    return rec
 
 
 def is_finished(rec, spec: dict) -> bool:
@@ -300,7 +305,7 @@ def _finest_comparison(rows: list[dict], compare_time: float) -> None:
 def build_table(specs: list[dict], compare_time: float) -> list[dict]:
     rows = []
     for s in specs:
-        rec = read_record(Path(s["record"]))
+        rec = read_record(Path(s["record"]), s)
         rows.append(dict(rec) if rec else {"case": s["case"], "status": "pending",
                                            **{f"axis_{k}": v for k, v in s["axes"].items()},
                                            "overrides": " ".join(s["overrides"])})
@@ -423,7 +428,7 @@ def sweep(grid_path, out=None, workers: int = 2, scheduler=None, retry_failed: b
         (out / sub).mkdir(parents=True, exist_ok=True)
     todo, skipped_failed = [], 0
     for s in specs:
-        rec = read_record(Path(s["record"]))
+        rec = read_record(Path(s["record"]), s)
         if is_finished(rec, s):
             continue
         if rec and rec.get("status") == "failed" and not retry_failed:
@@ -453,7 +458,10 @@ def _run_all(todo, specs, grid, out, workers, scheduler, log) -> int:
     cluster = client = None
     try:
         if scheduler:
-            client = Client(scheduler, timeout=30)
+            try:
+                client = Client(scheduler, timeout=10)
+            except (OSError, TimeoutError, ValueError) as exc:
+                raise GridError(f"--scheduler {scheduler}: cannot connect ({type(exc).__name__}: {exc})") from None
         else:
             cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=":0")
             client = Client(cluster)

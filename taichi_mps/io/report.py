@@ -148,60 +148,79 @@ def _draw_tank(ax, run: RunData, view) -> None:
         ax.add_patch(Rectangle((x, y), w, h, facecolor=WALL_GREY, edgecolor="none", zorder=1))
 
 
-def _draw_cell(ax, run: RunData, t: float, color_by: str, norm, cmap, view) -> Optional[float]:
-    """Draw ``run`` at the output time nearest ``t``; returns that time or None (cell marked n/a)."""
+def load_snapshot(run: RunData, t: float, color_by: str) -> dict:
+    """What the snapshot cell of ``run`` at ``t`` shows, read from the VTU files nearest ``t``:
+    {"t_out", "fluid_xy", "values", "disks" (x, y, r, angle rows)} or {"na": reason}. Raises
+    :class:`ReportError` for an unreadable VTU file or index."""
+    last = float(run.diagnostics["t"].max())
+    cell: dict = {"t_out": None, "fluid_xy": None, "values": None, "disks": None}
+    for name, wanted in (("particles.vtu.series", run.has_fluid), ("cylinders.vtu.series", run.cylinders is not None)):
+        if not wanted:
+            continue
+        if not (run.path / name).is_file():
+            return {"na": f"n/a\n(no VTU output:\n{name} missing)"}
+        hit = _series_at(run, name, t)
+        if hit is None:
+            return {"na": f"n/a\n(no output at t = {t:g} s;\nthe run ends at {last:g} s)"}
+        cell["t_out"], path = hit
+        m = _read_vtu(path)
+        try:
+            if name.startswith("particles"):
+                fluid = np.asarray(m.point_data["type"]).ravel() == 0
+                cell["fluid_xy"] = np.asarray(m.points)[fluid, :2]
+                if color_by == "velocity":
+                    cell["values"] = np.linalg.norm(np.asarray(m.point_data["velocity"])[fluid, :2], axis=1)
+                else:
+                    cell["values"] = np.asarray(m.point_data[color_by]).ravel()[fluid]
+            else:
+                r = np.asarray(m.point_data["radius"]).ravel()
+                ang = np.asarray(m.point_data["angle"]).ravel() if "angle" in m.point_data else np.zeros_like(r)
+                cell["disks"] = np.column_stack([np.asarray(m.points)[:, :2], r, ang])
+        except (KeyError, IndexError, ValueError) as exc:
+            raise ReportError(f"{path}: not a taichi-mps VTU file (no field {exc})") from None
+    if cell["t_out"] is None:
+        i = nearest_index(run.diagnostics["t"], t, 0.5 * run.interval + 1e-9)
+        if i is None:
+            return {"na": f"n/a\n(no output at t = {t:g} s;\nthe run ends at {last:g} s)"}
+        cell["t_out"] = float(run.diagnostics["t"][i])
+    return cell
+
+
+def _draw_cell(ax, run: RunData, cell: dict, norm, cmap, view) -> None:
+    """Draw one snapshot cell (from :func:`load_snapshot`)."""
     from matplotlib.collections import EllipseCollection, LineCollection
 
     ax.set_xlim(view[0], view[1])
     ax.set_ylim(view[2], view[3])
     ax.set_aspect("equal")
     ax.tick_params(labelsize=7)
-    part = _series_at(run, "particles.vtu.series", t) if run.has_fluid else None
-    cyl = _series_at(run, "cylinders.vtu.series", t) if run.cylinders is not None else None
-    if (run.has_fluid and part is None) or (run.cylinders is not None and cyl is None):
-        last = float(run.diagnostics["t"].max())
-        ax.text(0.5, 0.5, f"n/a\n(no output at t = {t:g} s;\nthe run ends at {last:g} s)", ha="center",
-                va="center", transform=ax.transAxes, fontsize=10, color="#444444")
+    if "na" in cell:
+        ax.text(0.5, 0.5, cell["na"], ha="center", va="center", transform=ax.transAxes, fontsize=10, color="#444444")
         ax.set_facecolor("#f2f2f2")
-        return None
+        return
     _draw_tank(ax, run, view)
-    t_out = None
-    if part is not None:
-        t_out, path = part
-        m = _read_vtu(path)
-        types = np.asarray(m.point_data["type"]).ravel()
-        fluid = types == 0
-        xy = np.asarray(m.points)[fluid, :2]
-        if color_by == "velocity":
-            vals = np.linalg.norm(np.asarray(m.point_data["velocity"])[fluid, :2], axis=1)
-        else:
-            vals = np.asarray(m.point_data[color_by]).ravel()[fluid]
-        l0 = float(run.config["domain"]["particle_spacing"])
-        w = np.full(xy.shape[0], l0)
+    if cell["fluid_xy"] is not None:
+        xy = cell["fluid_xy"]
+        w = np.full(xy.shape[0], float(run.config["domain"]["particle_spacing"]))
         ec = EllipseCollection(w, w, np.zeros_like(w), units="xy", offsets=xy, offset_transform=ax.transData,
                                cmap=cmap, norm=norm, zorder=2, linewidths=0)
-        ec.set_array(vals)
+        ec.set_array(cell["values"])
         ax.add_collection(ec)
-    if cyl is not None:
-        t_out, path = cyl
-        m = _read_vtu(path)
-        xy = np.asarray(m.points)[:, :2]
-        r = np.asarray(m.point_data["radius"]).ravel()
-        ang = np.asarray(m.point_data.get("angle", np.zeros(len(r)))).ravel()
+    if cell["disks"] is not None:
+        xy, r, ang = cell["disks"][:, :2], cell["disks"][:, 2], cell["disks"][:, 3]
         ec = EllipseCollection(2 * r, 2 * r, np.zeros_like(r), units="xy", offsets=xy,
                                offset_transform=ax.transData, facecolors=CYL_FACE, edgecolors=CYL_EDGE,
                                linewidths=0.6, zorder=3)
         ax.add_collection(ec)
         ends = xy + r[:, None] * np.stack([np.cos(ang), np.sin(ang)], axis=1)
         ax.add_collection(LineCollection(np.stack([xy, ends], axis=1), colors=CYL_EDGE, linewidths=0.6, zorder=4))
-    if t_out is None:
-        t_out = float(run.diagnostics["t"][nearest_index(run.diagnostics["t"], t, 0.5 * run.interval + 1e-9)])
-    ax.text(0.02, 0.97, f"t = {t_out:.3f} s", transform=ax.transAxes, ha="left", va="top", fontsize=8,
+    ax.text(0.02, 0.97, f"t = {cell['t_out']:.3f} s", transform=ax.transAxes, ha="left", va="top", fontsize=8,
             bbox=dict(facecolor="white", edgecolor="none", alpha=0.8, pad=1.5), zorder=5)
-    return t_out
 
 
-def plot_snapshots(runs: list[RunData], times: Sequence[float], color_by: str, path: Path) -> tuple[int, int]:
+def plot_snapshots(runs: list[RunData], times: Sequence[float], color_by: str, path: Path,
+                   cells: Optional[dict] = None) -> tuple[int, int]:
+    """The snapshot grid; ``cells[(i, j)]`` (time i, run j) from :func:`load_snapshot` (read here if None)."""
     import matplotlib.pyplot as plt
     from matplotlib.colors import Normalize
 
@@ -220,7 +239,8 @@ def plot_snapshots(runs: list[RunData], times: Sequence[float], color_by: str, p
         for j, run in enumerate(runs):
             ax = fig.add_subplot(gs[i, j])
             axes.append(ax)
-            _draw_cell(ax, run, t, color_by, norm, cmap, view)
+            cell = cells[(i, j)] if cells is not None else load_snapshot(run, t, color_by)
+            _draw_cell(ax, run, cell, norm, cmap, view)
             if i == 0:
                 ax.set_title(run.name, fontsize=9)
             if j == 0:
@@ -326,11 +346,12 @@ def plot_histograms(runs: list[RunData], times: Sequence[float], path: Path) -> 
     _save(fig, path)
 
 
-def write_plots(runs: list[RunData], times: Sequence[float], color_by: str, out: Path) -> dict:
+def write_plots(runs: list[RunData], times: Sequence[float], color_by: str, out: Path,
+                cells: Optional[dict] = None) -> dict:
     import matplotlib
 
     matplotlib.use("Agg", force=True)
-    sizes = {"snapshots.png": plot_snapshots(runs, times, color_by, out / "snapshots.png")}
+    sizes = {"snapshots.png": plot_snapshots(runs, times, color_by, out / "snapshots.png", cells)}
     plot_histograms(runs, times, out / "cylinder_x_hist.png")
     solid = [r for r in runs if r.cylinders is not None]
     _lines(out / "groups.png", "Groups of cylinders along x (a surface gap > 1 D starts a new group)",
@@ -449,8 +470,10 @@ def build_report(run_dirs: Sequence, out_dir, times: Sequence[float] = SNAPSHOT_
         import matplotlib  # noqa: F401
     except ImportError:
         raise ReportError("matplotlib is not installed (pip install matplotlib)") from None
+    # every VTU file the snapshots need is read before the first file is written
+    cells = {(i, j): load_snapshot(r, t, color_by) for i, t in enumerate(times) for j, r in enumerate(runs)}
     out.mkdir(parents=True, exist_ok=True)
-    write_plots(runs, times, color_by, out)
+    write_plots(runs, times, color_by, out, cells)
     write_markdown(runs, times, color_by, out / "report.md")
     return [out / p for p in PLOTS] + [out / "report.md"]
 
