@@ -18,6 +18,7 @@ names the folder. Every file is written atomically.
 from __future__ import annotations
 
 import math
+import re
 import sys
 from pathlib import Path
 from typing import Optional, Sequence
@@ -120,10 +121,12 @@ def _vrange(runs: list[RunData], color_by: str) -> tuple[float, float]:
 def snapshot_layout(n_runs: int, n_times: int, aspect: float) -> tuple[float, float]:
     """Figure size [in] of the snapshot grid: cells CELL_W wide, ``aspect`` = view height / width, plus
     room for titles (top), row labels (left) and the colour bar (right)."""
-    return (0.9 + CELL_W * n_runs + 1.1, 1.0 + (CELL_W * aspect + 0.3) * n_times)
+    return (0.9 + CELL_W * n_runs + 1.1, 1.25 + (CELL_W * aspect + 0.3) * n_times)
 
 
-def _view(runs: list[RunData]) -> tuple[float, float, float, float]:
+def _view(runs: list[RunData], cells: Optional[dict] = None) -> tuple[float, float, float, float]:
+    """[x0, x1, y0, y1] [m] shared by every cell: the tank with its walls, up to 1.25 x the initial liquid
+    and stack height or the highest particle or cylinder in the snapshots, at most the tank height."""
     x1 = max(r.width for r in runs)
     wall = max(float(r.config["domain"]["particle_spacing"]) * (int(r.config["domain"].get("wall_layers", 2)) +
                                                                 int(r.config["domain"].get("dummy_layers", 2)))
@@ -132,7 +135,13 @@ def _view(runs: list[RunData]) -> tuple[float, float, float, float]:
     for r in runs:
         if r.cylinders is not None and r.cylinders["y"].size:
             top = max(top, float(r.cylinders["y"].max()) + r.diameter)
-    height = min(max(float(r.config["domain"]["tank"]["height"]) for r in runs), 1.25 * top)
+    top *= 1.25
+    for c in (cells or {}).values():
+        if c.get("fluid_xy") is not None and c["fluid_xy"].size:
+            top = max(top, float(c["fluid_xy"][:, 1].max()) + 0.005)
+        if c.get("disks") is not None and c["disks"].size:
+            top = max(top, float((c["disks"][:, 1] + c["disks"][:, 2]).max()) + 0.005)
+    height = min(max(float(r.config["domain"]["tank"]["height"]) for r in runs), top)
     return (-wall - 0.003, x1 + wall + 0.003, -wall - 0.003, height)
 
 
@@ -218,18 +227,48 @@ def _draw_cell(ax, run: RunData, cell: dict, norm, cmap, view) -> None:
             bbox=dict(facecolor="white", edgecolor="none", alpha=0.8, pad=1.5), zorder=5)
 
 
+def _title(name: str, width: int = 44) -> str:
+    """A run name in at most three lines of ``width`` characters: the folder broken after "_" (two lines at
+    most, the rest cut with "..."), then the model in brackets."""
+    folder, _, rest = name.partition(" (")
+    parts = re.split(r"(?<=_)", folder)
+    lines = [""]
+    for part in parts:
+        if lines[-1] and len(lines[-1]) + len(part) > width:
+            lines.append("")
+        lines[-1] += part
+    if len(lines) > 2:
+        lines = [lines[0], (lines[1][: width - 3] + "...")]
+    return "\n".join(lines + ([f"({rest}"] if rest else []))
+
+
+def _figure_legend(fig, axs) -> float:
+    """One legend for the figure below the axes, one line per run (the labels of all axes, first seen
+    first); returns the fraction of the figure height it takes."""
+    handles: dict = {}
+    for ax in axs:
+        for h, lab in zip(*ax.get_legend_handles_labels()):
+            handles.setdefault(lab, h)
+    if not handles:
+        return 0.0
+    fig.legend(list(handles.values()), list(handles), loc="lower center", ncol=1, fontsize=8, frameon=False)
+    return (0.19 * len(handles) + 0.15) / fig.get_size_inches()[1]
+
+
 def plot_snapshots(runs: list[RunData], times: Sequence[float], color_by: str, path: Path,
                    cells: Optional[dict] = None) -> tuple[int, int]:
     """The snapshot grid; ``cells[(i, j)]`` (time i, run j) from :func:`load_snapshot` (read here if None)."""
     import matplotlib.pyplot as plt
     from matplotlib.colors import Normalize
 
-    view = _view(runs)
+    if cells is None:
+        cells = {(i, j): load_snapshot(r, t, color_by) for i, t in enumerate(times) for j, r in enumerate(runs)}
+    view = _view(runs, cells)
     aspect = (view[3] - view[2]) / (view[1] - view[0])
     size = snapshot_layout(len(runs), len(times), aspect)
     fig = plt.figure(figsize=size, dpi=DPI)
     W, H = size
-    left, right_pad, top, bottom = 0.9 / W, 1.1 / W, 0.5 / H, 0.5 / H
+    left, right_pad, top, bottom = 0.9 / W, 1.1 / W, 0.75 / H, 0.5 / H
     gs = fig.add_gridspec(len(times), len(runs), left=left, right=1 - right_pad, top=1 - top, bottom=bottom,
                           wspace=0.12, hspace=0.3 / (CELL_W * aspect))
     vmin, vmax = _vrange(runs, color_by)
@@ -239,10 +278,9 @@ def plot_snapshots(runs: list[RunData], times: Sequence[float], color_by: str, p
         for j, run in enumerate(runs):
             ax = fig.add_subplot(gs[i, j])
             axes.append(ax)
-            cell = cells[(i, j)] if cells is not None else load_snapshot(run, t, color_by)
-            _draw_cell(ax, run, cell, norm, cmap, view)
+            _draw_cell(ax, run, cells[(i, j)], norm, cmap, view)
             if i == 0:
-                ax.set_title(run.name, fontsize=9)
+                ax.set_title(_title(run.name), fontsize=8.5)
             if j == 0:
                 ax.set_ylabel(f"t = {t:g} s\ny [m]", fontsize=9)
             if i == len(times) - 1:
@@ -254,7 +292,7 @@ def plot_snapshots(runs: list[RunData], times: Sequence[float], color_by: str, p
         cb = fig.colorbar(sm, cax=cax, extend="max")
         cb.set_label("liquid: " + FIELD_LABEL[color_by], fontsize=9)
         cb.ax.tick_params(labelsize=8)
-    fig.suptitle("Snapshots (orange disks: cylinders; grey: tank walls)", fontsize=10, y=1 - 0.12 / H)
+    fig.suptitle("Snapshots (orange disks: cylinders; grey: tank walls)", fontsize=10, y=1 - 0.08 / H)
     _save(fig, path)
     return int(round(W * DPI)), int(round(H * DPI))
 
@@ -278,7 +316,7 @@ def _lines(path: Path, title: str, panels: list[tuple[str, list[tuple[RunData, n
            none_msg: str, step: bool = False) -> None:
     import matplotlib.pyplot as plt
 
-    fig, axs = plt.subplots(len(panels), 1, figsize=(7.0, 2.6 * len(panels) + 0.6), dpi=DPI, squeeze=False,
+    fig, axs = plt.subplots(len(panels), 1, figsize=(7.0, 2.6 * len(panels) + 0.6 + 0.19 * len(runs_of(panels)) + 0.15), dpi=DPI, squeeze=False,
                             sharex=True)
     for ax, (ylabel, series) in zip(axs[:, 0], panels):
         drawn = False
@@ -294,14 +332,22 @@ def _lines(path: Path, title: str, panels: list[tuple[str, list[tuple[RunData, n
                 drawn = True
         if not drawn:
             _no_data(ax, none_msg)
-        else:
-            ax.legend(fontsize=8)
         ax.set_ylabel(ylabel)
         ax.grid(alpha=0.3)
     axs[-1, 0].set_xlabel("t [s]")
     fig.suptitle(title, fontsize=10)
-    fig.tight_layout()
+    fig.tight_layout(rect=(0, _figure_legend(fig, axs[:, 0]), 1, 1))
     _save(fig, path)
+
+
+def runs_of(panels) -> list:
+    """The runs drawn in ``panels`` (each once)."""
+    seen: list = []
+    for _, series in panels:
+        for run, *_ in series:
+            if all(run is not r for r in seen):
+                seen.append(run)
+    return seen
 
 
 def _diag(run: RunData, col: str, solved: bool = False) -> tuple[np.ndarray, np.ndarray]:
@@ -318,7 +364,7 @@ def _diag(run: RunData, col: str, solved: bool = False) -> tuple[np.ndarray, np.
 def plot_histograms(runs: list[RunData], times: Sequence[float], path: Path) -> None:
     import matplotlib.pyplot as plt
 
-    fig, axs = plt.subplots(len(times), 1, figsize=(7.0, 2.3 * len(times) + 0.6), dpi=DPI, squeeze=False,
+    fig, axs = plt.subplots(len(times), 1, figsize=(7.0, 2.3 * len(times) + 0.6 + 0.19 * len(runs) + 0.15), dpi=DPI, squeeze=False,
                             sharex=True)
     W = max(r.width for r in runs)
     D = min([r.diameter for r in runs if r.diameter] or [W / 26])
@@ -329,20 +375,19 @@ def plot_histograms(runs: list[RunData], times: Sequence[float], path: Path) -> 
             cx = run.cylinder_x(t)
             if cx is None:
                 continue
-            ax.hist(cx[1], bins=bins, histtype="step", lw=1.5, color=run.style["color"],
-                    label=f"{run.name} (t = {cx[0]:.3f} s)")
+            ax.hist(cx[1], bins=bins, histtype="step", lw=1.5, color=run.style["color"], label=run.name)
             drawn = True
-        if drawn:
-            ax.legend(fontsize=8)
-        else:
+        if not drawn:
             _no_data(ax, f"n/a: no run has cylinder output at t = {t:g} s")
         ax.set_ylabel(f"cylinders\nat t = {t:g} s")
         ax.yaxis.get_major_locator().set_params(integer=True)
         ax.set_xlim(0, W)
         ax.grid(alpha=0.3)
     axs[-1, 0].set_xlabel(f"cylinder centre x [m] (bins of one diameter, D = {D:g} m; tank 0..{W:g} m)")
-    fig.suptitle("Cylinder positions along x", fontsize=10)
-    fig.tight_layout()
+    fig.suptitle("Cylinder positions along x (each run at its output time nearest the named one)", fontsize=10)
+    for run in runs:   # every run in the legend, also one without cylinder output at the first time
+        axs[0, 0].plot([], [], color=run.style["color"], label=run.name) if run.cylinders is not None else None
+    fig.tight_layout(rect=(0, _figure_legend(fig, axs[:, 0]), 1, 1))
     _save(fig, path)
 
 
@@ -385,7 +430,7 @@ def _fmt(v, spec: str = ".4f") -> str:
 def table_rows(runs: list[RunData], times: Sequence[float]) -> list[tuple[str, list[str]]]:
     """(label, one cell per run) rows of the report table."""
     figs = [figures(r, times) for r in runs]
-    rows = [("folder", [f"`{r.path}`" for r in runs]),
+    rows = [("folder", [f"`{r.path.resolve()}`" for r in runs]),
             ("coupling model", [r.model or ("none (no liquid)" if not r.has_fluid else "none (no cylinders)")
                                 for r in runs]),
             ("case", [str(r.config.get("name", "")) for r in runs]),
@@ -433,8 +478,8 @@ def write_markdown(runs: list[RunData], times: Sequence[float], color_by: str, p
               f"- **Wall gap**: distance from a cylinder's surface to the wall's inner face along x: x - R (left "
               f"wall, face x = 0), W - x - R (right wall, face x = W). At the right wall: gap <= {RIGHT_WALL_D:g} D; "
               f"at the left wall: gap <= {LEFT_WALL_D:g} D.",
-              "- **Water front**: diagnostics.csv `front_x`, the centre x of the furthest liquid particle near "
-              "the floor.",
+              "- **Water front**: diagnostics.csv `front_x`, the centre x of the furthest liquid particle within "
+              "2 l0 of the floor (W - l0/2 once the water has reached the right wall).",
               "- **Centre of mass**: diagnostics.csv `dem_com_x`, `dem_com_y` of the cylinders.", "",
               "Plots:", "",
               f"- `snapshots.png`: runs as columns, times as rows; liquid coloured by {FIELD_LABEL[color_by]}",
