@@ -89,9 +89,11 @@ def test_local_cluster_table(tmp_path):
 
 
 def test_killed_sweep_resumes(tmp_path):
-    grid = _grid(tmp_path, "  model: [two_fluid, overlap_mixed]")
+    """The shipped tiny grid (two cases), one worker: SIGKILL to the whole sweep once the first case is
+    recorded; the rerun keeps the first (same run id, its files untouched) and runs the second."""
+    grid = REPO / "tools" / "sweep_tiny.yaml"
     out = tmp_path / "sw"
-    first, second = "model=two_fluid", "model=overlap_mixed"
+    first, second = "l0=0.0025_model=two_fluid", "l0=0.0025_model=overlap_mixed"
     proc = subprocess.Popen([sys.executable, str(SWEEP), str(grid), "-o", str(out), "--workers", "1"],
                             env=_env(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, start_new_session=True)
     rec = out / "records" / f"{first}.json"
