@@ -359,18 +359,22 @@ def pareto_front(points: list[tuple[float, float]]) -> list[int]:
     return front
 
 
-def plot_pareto(rows: list[dict], path: Path) -> bool:
-    """Error against wall time, one point per finished configuration; the Pareto front joined."""
+def plot_pareto(rows: list[dict], path: Path, compare_time: float = 0.3) -> bool:
+    """Error against wall time, one point per finished configuration; the Pareto front joined. The finest
+    runs, the references of the cylinder error (0 by definition), are drawn hollow and kept off the front."""
     import matplotlib
 
     matplotlib.use("Agg", force=True)
     import matplotlib.pyplot as plt
     from taichi_mps.io.output import atomic_path
 
-    pts = [r for r in rows if r.get("status") == "done" and r.get("error_metric") is not None and r.get("wall_s")]
+    done = [r for r in rows if r.get("status") == "done" and r.get("error_metric") is not None and r.get("wall_s")]
+    refs = [r for r in done if r.get("front_rms_delay") is None and r.get("finest_case") == r["case"]]
+    pts = [r for r in done if all(r is not q for q in refs)]
     fig, ax = plt.subplots(figsize=(7.5, 5.0), dpi=100)
     if not pts:
-        ax.text(0.5, 0.5, "no finished case with an error metric", ha="center", va="center", transform=ax.transAxes)
+        ax.text(0.5, 0.5, "no finished case with an error metric" + (" (only reference runs)" if refs else ""),
+                ha="center", va="center", transform=ax.transAxes)
     else:
         models = sorted({str(r.get("model")) for r in pts})
         schemes = sorted({str(r.get("scheme")) for r in pts})
@@ -380,6 +384,13 @@ def plot_pareto(rows: list[dict], path: Path) -> bool:
                        marker=markers[schemes.index(str(r.get("scheme"))) % len(markers)], s=40, zorder=3)
             ax.annotate(f"l0 = {r['l0'] * 1e3:.3g} mm", (r["wall_s"], r["error_metric"]), fontsize=6,
                         xytext=(3, 3), textcoords="offset points")
+        for r in refs:
+            ax.scatter(r["wall_s"], 0.0, facecolors="none", edgecolors=f"C{models.index(str(r.get('model'))) % 10}"
+                       if str(r.get("model")) in models else "grey",
+                       marker=markers[schemes.index(str(r.get("scheme"))) % len(markers)]
+                       if str(r.get("scheme")) in schemes else "o", s=40, zorder=3)
+        if refs:
+            ax.scatter([], [], facecolors="none", edgecolors="grey", label="finest run of its model (the reference)")
         front = pareto_front([(r["wall_s"], r["error_metric"]) for r in pts])
         ax.plot([pts[i]["wall_s"] for i in front], [pts[i]["error_metric"] for i in front], "k--", lw=0.8,
                 zorder=2)
@@ -399,7 +410,7 @@ def plot_pareto(rows: list[dict], path: Path) -> bool:
     dam = any(r.get("front_rms_delay") is not None for r in pts)
     ax.set_xlabel("wall time of the case [s] (subprocess, Taichi start-up and compilation included)")
     ax.set_ylabel("front RMS error vs Martin & Moyce (delay fitted) [-]" if dam else
-                  "RMS of sorted cylinder x vs the finest run of the model [D]")
+                  f"RMS of sorted cylinder x at {compare_time:g} s\nvs the finest run of the model [D]")
     ax.set_title("Error against cost per configuration", fontsize=10)
     ax.grid(alpha=0.3, which="both")
     fig.tight_layout()
@@ -443,7 +454,7 @@ def sweep(grid_path, out=None, workers: int = 2, scheduler=None, retry_failed: b
         code = _run_all(todo, specs, grid, out, workers, scheduler, log)
     rows = build_table(specs, grid["compare_time"])
     write_table(rows, out)
-    plot_pareto(rows, out / "pareto.png")
+    plot_pareto(rows, out / "pareto.png", grid["compare_time"])
     failed = [r["case"] for r in rows if r.get("status") == "failed"]
     log(f"{'interrupted' if code == 130 else 'finished'}: {sum(r.get('status') == 'done' for r in rows)} done, "
         f"{len(failed)} failed, {sum(r.get('status') == 'pending' for r in rows)} pending"
