@@ -2,7 +2,9 @@
 PY ?= python3.11
 VENV := .venv
 BIN := $(VENV)/bin
-CASE ?= cases/dam_break.yaml
+CASE ?= cases/dam_break_cylinders.yaml
+OUT ?= out/$(basename $(notdir $(CASE)))
+ARGS ?=
 export TI_SKIP_VERSION_CHECK := ON
 
 .PHONY: run test bench venv clean
@@ -16,7 +18,8 @@ $(BIN)/taichi-mps: pyproject.toml
 venv: $(BIN)/taichi-mps
 
 run: venv
-	$(BIN)/taichi-mps run $(CASE)
+	$(BIN)/taichi-mps run $(CASE) -o $(OUT) $(ARGS)
+	$(BIN)/taichi-mps report $(OUT) -o $(OUT)/report
 
 test: venv
 	$(BIN)/python -m pytest -q
