@@ -24,8 +24,7 @@ import yaml
 from taichi_mps.config import case_from_dict, load_case
 from taichi_mps.io.output import load_checkpoint, save_checkpoint
 
-CASES_DIR = Path(__file__).resolve().parent.parent / "cases"
-ENV = dict(os.environ, TI_SKIP_VERSION_CHECK="ON")
+from helpers import CASES_DIR, ENV, cli  # noqa: E402,F401
 
 TINY = {
     "name": "tiny",
@@ -40,10 +39,6 @@ DIAG_COLUMNS = ["t", "dt", "steps", "wall_time", "ppe_iterations", "ppe_residual
                 "potential_energy", "front_x", "mean_pressure", "max_pressure", "fluid_particles", "lost_particles"]
 OUTPUT_TIMES = [0.0, 0.02, 0.04]
 
-
-def cli(*args, cwd, timeout=180) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "taichi_mps", *map(str, args)], cwd=cwd, env=ENV,
-                          capture_output=True, text=True, timeout=timeout)
 
 
 def write_case(path: Path, data: dict) -> Path:

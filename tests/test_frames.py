@@ -15,8 +15,7 @@ import yaml
 from taichi_mps.io.render import DISK_COLOR, _VIRIDIS
 from test_render import read_png
 
-CASES_DIR = Path(__file__).resolve().parent.parent / "cases"
-ENV = dict(os.environ, TI_SKIP_VERSION_CHECK="ON")
+from helpers import CASES_DIR, ENV, cli  # noqa: E402,F401
 
 # a fluid column behind a gate that is lifted at 1 m/s; frames large enough to be annotated
 TINY_GATE = {
@@ -30,10 +29,6 @@ TINY_GATE = {
                "frames": {"enabled": True, "size": [480, 320], "color_by": "pressure"}},
 }
 
-
-def cli(*args, cwd, timeout=180) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "taichi_mps", *map(str, args)], cwd=cwd, env=ENV,
-                          capture_output=True, text=True, timeout=timeout)
 
 
 def snapshot(folder: Path) -> dict:

@@ -20,8 +20,7 @@ import yaml
 from taichi_mps import limits, safeyaml
 from taichi_mps.config import CaseConfig, ConfigError, case_from_dict, load_case
 
-CASES_DIR = Path(__file__).resolve().parent.parent / "cases"
-ENV = dict(os.environ, TI_SKIP_VERSION_CHECK="ON")
+from helpers import CASES_DIR, ENV, cli  # noqa: E402,F401
 
 BASE = {
     "name": "tiny",

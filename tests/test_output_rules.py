@@ -24,8 +24,7 @@ import yaml
 
 from taichi_mps.io.output import load_checkpoint, save_checkpoint
 
-CASES_DIR = Path(__file__).resolve().parent.parent / "cases"
-ENV = dict(os.environ, TI_SKIP_VERSION_CHECK="ON")
+from helpers import CASES_DIR, ENV, cli  # noqa: E402,F401
 TINY = {
     "name": "tiny",
     "backend": {"arch": "cpu", "precision": "f64", "threads": 2},
@@ -36,10 +35,6 @@ TINY = {
                "frames": {"enabled": False, "size": [160, 96]}},
 }
 
-
-def cli(*args, cwd, timeout=180) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "taichi_mps", *map(str, args)], cwd=cwd, env=ENV,
-                          capture_output=True, text=True, timeout=timeout)
 
 
 def snapshot(folder: Path) -> dict:
