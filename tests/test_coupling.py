@@ -311,3 +311,26 @@ def test_zhang_dam_break_groups(model):
     assert r[0.1]["groups"] == [33]          # still one stack behind the lifting gate
     assert len(r[0.3]["groups"]) >= 2, r
     assert r[0.5]["right"] >= 1 and r[0.5]["left"] >= 1, r
+
+
+@pytest.mark.slow
+def test_coupled_restart_is_bit_for_bit(tmp_path):
+    """A two_fluid run of the Zhang case to 0.04 s, and the same run stopped at 0.02 s and continued with
+    --restart: every state array of the final checkpoints is identical (fixed-order body sums, no float
+    atomics; the solid particles' rigid offsets and masses are rebuilt from the case)."""
+    from helpers import CASES_DIR, cli
+    from taichi_mps.io.output import load_checkpoint
+    case = CASES_DIR / "dam_break_cylinders.yaml"
+    common = ["--set", "domain.particle_spacing=0.0025", "--set", "coupling.model=two_fluid", "--set",
+              "output.interval=0.02", "--set", "output.frames.enabled=false", "--no-progress"]
+    a, b = tmp_path / "A", tmp_path / "B"
+    assert cli("run", case, "-o", a, "--set", "time.end=0.04", *common, cwd=tmp_path).returncode == 0
+    assert cli("run", case, "-o", b, "--set", "time.end=0.02", *common, cwd=tmp_path).returncode == 0
+    first = sorted((b / "checkpoints").glob("*.npz"))[-1]
+    proc = cli("run", case, "-o", b, "--restart", first, "--set", "time.end=0.04", *common, cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    sa, _ = load_checkpoint(sorted((a / "checkpoints").glob("*.npz"))[-1])
+    sb, _ = load_checkpoint(sorted((b / "checkpoints").glob("*.npz"))[-1])
+    assert sa.keys() == sb.keys() and "fluid/pos" in sa and "dem/x" in sa
+    for key in sa:
+        assert np.array_equal(sa[key], sb[key]), key
