@@ -162,10 +162,8 @@ class Simulation:
                                    "its driver miscompiles the kernel: use arch cpu (or cuda)")
         if self.coupling_model is not None:
             from .coupling import make_coupling
-            first = int((types == FLUID).sum())
             self.coupling = make_coupling(self.coupling_model, self.fluid, self.dem, self.coupling_config,
-                                          case.solids.density, (first, first + int((types == SOLID).sum())),
-                                          body_of)
+                                          case.solids.density, int((types == FLUID).sum()), body_of)
         self.num_fluid = int((types == FLUID).sum())
         self.num_solid = int((types == SOLID).sum())
         self.num_wall = int((types == WALL).sum())
@@ -260,10 +258,7 @@ class Simulation:
         ps.build_neighbour_list()
         t0 = self._tick("neighbours", t0)
         if self.coupling is not None:
-            c0 = _time.perf_counter()
-            self.coupling.after_predict(dt)
-            self.coupling_wall += _time.perf_counter() - c0
-            t0 = self._tick("coupling", t0)
+            t0 = self._coupling_hook(self.coupling.after_predict, dt, t0)
         if fluid.collision:
             fluid.particle_collision(dt)
         fluid.assemble_ppe(dt)
@@ -281,12 +276,16 @@ class Simulation:
         self.max_speed = math.sqrt(fluid.max_speed_sq[None])
         t0 = self._tick("projection", t0)
         if self.coupling is not None:
-            c0 = _time.perf_counter()
-            self.coupling.body_forces(dt)
-            self.coupling_wall += _time.perf_counter() - c0
-            self._tick("coupling", t0)
+            self._coupling_hook(self.coupling.body_forces, dt, t0)
         if not math.isfinite(self.max_speed) or self.max_speed > 1e3:
             raise SimulationDiverged(f"fluid speed {self.max_speed:.3g} m/s at t = {self.t:.6g} s: the run blew up")
+
+    def _coupling_hook(self, hook, dt: float, t0: float) -> float:
+        """Run one coupling hook, adding its wall time to coupling_wall (and to the 'coupling' phase)."""
+        c0 = _time.perf_counter()
+        hook(dt)
+        self.coupling_wall += _time.perf_counter() - c0
+        return self._tick("coupling", t0)
 
     def coupling_share(self) -> float:
         """Share of the stepping wall time spent in the coupling hooks so far (CPU kernels run synchronously,
@@ -303,10 +302,7 @@ class Simulation:
             self.dem.advance(self.t, dt)
             t0 = self._tick("dem", t0)
             if self.coupling is not None:
-                c0 = _time.perf_counter()
-                self.coupling.after_dem(dt)
-                self.coupling_wall += _time.perf_counter() - c0
-                self._tick("coupling", t0)
+                self._coupling_hook(self.coupling.after_dem, dt, t0)
         self.dt = dt
         self.t += dt
         self.steps += 1

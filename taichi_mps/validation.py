@@ -287,9 +287,8 @@ def contact_in_water(model: str, D_over_l0: float = 6.0, v: float = 0.3, T: floa
 
 
 def resting_cylinder(model: str, D_over_l0: float = 4.0, T: float = 0.3, threads: int = 2):
-    """Aluminium disk D = 1 cm resting on the floor under still water 4 cm deep: its largest displacement
-    over T after release [D]
-    (held 0.1 s first while the water settles)."""
+    """Aluminium disk D = 1 cm resting on the floor under still water 4 cm deep, held 0.1 s while the water
+    settles: its largest displacement over T after release [D]."""
     from .simulation import Simulation
     D = 0.01
     sim = Simulation(coupled_case(model, width=0.06, height=0.06, water=0.04, l0=D / D_over_l0,

@@ -30,11 +30,12 @@ def needs_variable_density(model: str) -> bool:
     return model in ("two_fluid", "overlap_mixed")
 
 
-def make_coupling(model: str, fluid, dem, config, solid_density: float, solid_range=None, body_of=None):
-    """The model object for ``coupling.model`` (``solid_range``/``body_of``: two_fluid's solid particles)."""
+def make_coupling(model: str, fluid, dem, config, solid_density: float, first_solid: int = 0, body_of=None):
+    """The model object for ``coupling.model``; two_fluid's solid particles start at index ``first_solid``,
+    body by body (``body_of``: the body of each)."""
     if model == "two_fluid":
         from .two_fluid import TwoFluid
-        return TwoFluid(fluid, dem, config, solid_density, solid_range[0], body_of)
+        return TwoFluid(fluid, dem, solid_density, first_solid, body_of)
     if model == "overlap_single":
         from .overlap_single import OverlapSingle
         return OverlapSingle(fluid, dem, config, solid_density)

@@ -34,6 +34,7 @@ import numpy as np
 import taichi as ti
 
 from ..geometry import FLUID
+from .model import CouplingModel
 
 MAX_BODIES_PER_PARTICLE = 3
 
@@ -111,7 +112,7 @@ def cell_disk_area(p, c, r, l0):
 # Shared machinery of the overlap models
 # ---------------------------------------------------------------------------------------------
 @ti.data_oriented
-class OverlapCoupling:
+class OverlapCoupling(CouplingModel):
     """Base of :class:`OverlapSingle` and :class:`OverlapMixed`.
 
     Step hooks (called by :meth:`taichi_mps.simulation.Simulation.step`):
@@ -123,9 +124,7 @@ class OverlapCoupling:
     mixed = False   # OverlapMixed: mixture density (eq. 16) in the fluid solve
 
     def __init__(self, fluid, dem, config, solid_density: float):
-        self.fluid, self.dem, self.ps = fluid, dem, fluid.ps
-        self.l0 = self.ps.l0
-        self.cell_volume = self.l0 ** self.ps.dim
+        super().__init__(fluid, dem)
         self.exact = config.overlap_fraction == "exact"
         self.rho_l = fluid.rho
         self.rho_s = float(solid_density)
@@ -137,8 +136,6 @@ class OverlapCoupling:
         self.vel_start = ti.Vector.field(2, float, n)    # u^n
         self.coupling_dv = ti.Vector.field(2, float, n)  # du_c imposed this step [m/s]
         self.overflow = ti.field(ti.i32, ())
-        self.hydro_force = ti.Vector.field(2, float, nb)   # F_b [N/m]
-        self.hydro_torque = ti.field(float, nb)            # T_b [N m/m]
         self.wet_volume = ti.field(float, nb)              # sum_i phi_ib V_i [m^2]
 
     # -- overlap fraction ----------------------------------------------------------------------
@@ -169,7 +166,7 @@ class OverlapCoupling:
             u0 = self.ps.vel[i]
             if self.ps.type[i] == FLUID:
                 p = self.ps.pos[i]
-                reach = 0.5 * self.l0 * 1.4143
+                reach = 0.5 * ti.sqrt(2.0) * self.l0   # centre to cell corner
                 for b in range(self.dem.n):
                     c = self.dem.pos[b]
                     r = self.dem.radius[b]
@@ -227,11 +224,8 @@ class OverlapCoupling:
                                 F += w * fd
                                 T += w * (d[0] * fd[1] - d[1] * fd[0])
                                 vw += w
-            self.hydro_force[b] = F
-            self.hydro_torque[b] = T
             self.wet_volume[b] = vw
-            self.dem.force_ext[b] = F
-            self.dem.torque_ext[b] = T
+            self.set_body_load(b, F, T)
 
     # -- step hooks ----------------------------------------------------------------------------
     def after_predict(self, dt: float):
@@ -245,28 +239,16 @@ class OverlapCoupling:
         pass
 
     # -- diagnostics and output ----------------------------------------------------------------
-    @ti.kernel
-    def _liquid_momentum(self) -> ti.types.vector(2, float):
-        """sum over liquid of rho_l V (1 - phi_i) u_i: the liquid outside the disks (serial, deterministic)."""
-        out = ti.Vector.zero(float, 2)
-        ti.loop_config(serialize=True)
-        for i in range(self.ps.n):
-            if self.ps.type[i] == FLUID:
-                out += self.rho_l * self.cell_volume * (1.0 - self.phi_total[i]) * self.ps.vel[i]
-        return out
-
-    def liquid_momentum(self) -> np.ndarray:
-        return np.asarray(self._liquid_momentum(), float)
+    @ti.func
+    def liquid_share(self, i):
+        """The liquid outside the disks: 1 - phi_i."""
+        return 1.0 - self.phi_total[i]
 
     def particle_fields(self) -> dict:
         """Per-particle output: phi and the interaction force density f_int = rho du_c / dt [N/m^3]."""
         rho = self.fluid.density.to_numpy()[:, None] if self.fluid.variable_density else self.rho_l
         dv = self.coupling_dv.to_numpy()
         return {"phi": self.phi_total.to_numpy(), "interaction_force": rho * dv / getattr(self, "last_dt", 1.0)}
-
-    def body_fields(self) -> dict:
-        f = self.hydro_force.to_numpy()
-        return {"fx": f[:, 0], "fy": f[:, 1], "torque": self.hydro_torque.to_numpy()}
 
     def state_numpy(self) -> dict:
         return {"density": self.fluid.density.to_numpy()} if self.mixed else {}

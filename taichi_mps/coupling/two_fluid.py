@@ -27,7 +27,8 @@ treated as centred (the offset's gravity torque is removed from T_b).
 import numpy as np
 import taichi as ti
 
-from ..geometry import FLUID, disk_lattice_nodes
+from ..geometry import disk_lattice_nodes
+from .model import CouplingModel
 
 
 def solid_particles(disks: np.ndarray, l0: float) -> tuple[np.ndarray, np.ndarray]:
@@ -43,12 +44,11 @@ def solid_particles(disks: np.ndarray, l0: float) -> tuple[np.ndarray, np.ndarra
 
 
 @ti.data_oriented
-class TwoFluid:
+class TwoFluid(CouplingModel):
     """Rigid connection of the solid particles [first, first + m) (body by body) to the DEM disks."""
 
-    def __init__(self, fluid, dem, config, solid_density: float, first: int, body_of: np.ndarray):
-        self.fluid, self.dem, self.ps = fluid, dem, fluid.ps
-        self.l0 = self.ps.l0
+    def __init__(self, fluid, dem, solid_density: float, first: int, body_of: np.ndarray):
+        super().__init__(fluid, dem)
         self.rho_s = float(solid_density)
         self.first = int(first)
         self.m = len(body_of)
@@ -66,8 +66,6 @@ class TwoFluid:
         self.body = ti.field(ti.i32, self.m)
         self.start = ti.field(ti.i32, nb + 1)
         self.vel_start = ti.Vector.field(2, float, self.m)
-        self.hydro_force = ti.Vector.field(2, float, nb)
-        self.hydro_torque = ti.field(float, nb)
         self.offset.from_numpy(q)
         self.body.from_numpy(body_of.astype(np.int32))
         self.start.from_numpy(starts)
@@ -78,6 +76,14 @@ class TwoFluid:
     def _set_density(self, rho_s: float):
         for k in range(self.m):
             self.fluid.density[self.first + k] = rho_s
+
+    @ti.func
+    def offset_now(self, k):
+        """r_k - c_b = R(theta_b) q_k: solid particle k's offset from its body's centre at the body's angle."""
+        b = self.body[k]
+        ca, sa = ti.cos(self.dem.angle[b]), ti.sin(self.dem.angle[b])
+        q = self.offset[k]
+        return ti.Vector([ca * q[0] - sa * q[1], sa * q[0] + ca * q[1]])
 
     @ti.kernel
     def _store_start_velocity(self):
@@ -92,28 +98,20 @@ class TwoFluid:
         for b in range(self.dem.n):
             F = ti.Vector.zero(float, 2)
             T = 0.0
-            ca, sa = ti.cos(self.dem.angle[b]), ti.sin(self.dem.angle[b])
             for k in range(self.start[b], self.start[b + 1]):
                 acc = (self.ps.vel[self.first + k] - self.vel_start[k]) / dt
-                q = self.offset[k]
-                d = ti.Vector([ca * q[0] - sa * q[1], sa * q[0] + ca * q[1]])   # r_i^n - c_b
+                d = self.offset_now(k)   # r_i^n - c_b
                 F += mp * acc
                 a = acc - g
                 T += mp * (d[0] * a[1] - d[1] * a[0])
-            F -= self.dem.mass[b] * g
-            self.hydro_force[b] = F
-            self.hydro_torque[b] = T
-            self.dem.force_ext[b] = F
-            self.dem.torque_ext[b] = T
+            self.set_body_load(b, F - self.dem.mass[b] * g, T)
 
     @ti.kernel
     def _rigid_reset(self):
         """r_i = c_b + R(theta_b) q_i, u_i = V_b + omega_b x (r_i - c_b)."""
         for k in range(self.m):
             b = self.body[k]
-            ca, sa = ti.cos(self.dem.angle[b]), ti.sin(self.dem.angle[b])
-            q = self.offset[k]
-            d = ti.Vector([ca * q[0] - sa * q[1], sa * q[0] + ca * q[1]])
+            d = self.offset_now(k)
             i = self.first + k
             self.ps.pos[i] = self.dem.pos[b] + d
             self.ps.vel[i] = self.dem.vel[b] + self.dem.omega[b] * ti.Vector([-d[1], d[0]])
@@ -127,31 +125,3 @@ class TwoFluid:
 
     def after_dem(self, dt: float):
         self._rigid_reset()
-
-    # -- diagnostics and output ----------------------------------------------------------------
-    @ti.kernel
-    def _liquid_momentum(self) -> ti.types.vector(2, float):
-        out = ti.Vector.zero(float, 2)
-        m = self.fluid.rho * self.l0 ** 2
-        ti.loop_config(serialize=True)
-        for i in range(self.ps.n):
-            if self.ps.type[i] == FLUID:
-                out += m * self.ps.vel[i]
-        return out
-
-    def liquid_momentum(self) -> np.ndarray:
-        return np.asarray(self._liquid_momentum(), float)
-
-    def particle_fields(self) -> dict:
-        return {}
-
-    def body_fields(self) -> dict:
-        f = self.hydro_force.to_numpy()
-        return {"fx": f[:, 0], "fy": f[:, 1], "torque": self.hydro_torque.to_numpy()}
-
-    def state_numpy(self) -> dict:
-        return {}
-
-    def load_state(self, s: dict):
-        pass
-
