@@ -281,5 +281,148 @@ def front_against_martin_moyce(run: RunData, T_max: float = 3.5, delays=np.arang
     return {"rms_raw": raw, "rms_delay": float(errs[k]), "delay_T": float(delays[k])}
 
 
+# ---------------------------------------------------------------------------------------------
+# Validation figures of single-purpose runs (still water, a floating disk, a settling disk)
+# ---------------------------------------------------------------------------------------------
+def particle_snapshots(run: RunData, t_from: float = 0.0) -> list[tuple[float, dict]]:
+    """The particle VTU outputs of ``run`` at t >= ``t_from``: [(t, {"pos" (n, 2), "type", "pressure"})]."""
+    import meshio
+
+    from .io.output import VtuSeries
+
+    path = run.path / "particles.vtu.series"
+    if not path.is_file():
+        raise RunDataError(f"{run.path}: no particle output (particles.vtu.series missing; output.vtu off?)")
+    try:
+        files = VtuSeries(path).files
+    except ValueError as exc:
+        raise RunDataError(str(exc)) from None
+    out = []
+    for f in files:
+        if float(f["time"]) < t_from - 1e-12:
+            continue
+        try:
+            m = meshio.read(run.path / f["name"])
+            snap = {"pos": np.asarray(m.points)[:, :2], "type": np.asarray(m.point_data["type"]).ravel(),
+                    "pressure": np.asarray(m.point_data["pressure"]).ravel()}
+        except Exception as exc:  # meshio raises many kinds
+            raise RunDataError(f"{run.path / f['name']}: cannot read it ({type(exc).__name__}: {exc})") from None
+        out.append((float(f["time"]), snap))
+    return out
+
+
+def free_surface_level(pos: np.ndarray, l0: float, exclude_x: Optional[tuple[float, float]] = None) -> float:
+    """Mean free-surface height [m] of liquid particles ``pos`` on a lattice of spacing l0: the top particle
+    of each lattice column plus l0/2 (the top of its cell), averaged over the columns outside ``exclude_x``
+    (as ``validation.water_level``)."""
+    if exclude_x is not None:
+        pos = pos[(pos[:, 0] < exclude_x[0]) | (pos[:, 0] > exclude_x[1])]
+    if pos.size == 0:
+        return float("nan")
+    cols = np.round(pos[:, 0] / l0 - 0.5).astype(int)
+    return float(np.mean([pos[cols == c, 1].max() for c in np.unique(cols)]) + 0.5 * l0)
+
+
+def _gravity(cfg: dict) -> float:
+    return math.hypot(*[float(v) for v in cfg.get("gravity", [0.0, -9.81])])
+
+
+def is_still_water(run: RunData) -> bool:
+    """Liquid at rest from the start: no solids, no gates, and every fluid block spans the tank's width."""
+    cfg = run.config
+    blocks = (cfg.get("fluid") or {}).get("blocks") or []
+    return bool(blocks) and cfg.get("solids") is None and not cfg.get("gates") and all(
+        abs(float(b["x"][0])) < 1e-12 and abs(float(b["x"][1]) - run.width) < 1e-9 for b in blocks)
+
+
+def hydrostatic_figures(run: RunData, t_from: Optional[float] = None) -> Optional[dict]:
+    """For a still-water run (:func:`is_still_water`), from the particle outputs at t >= ``t_from``
+    (default: the second half of the run): the pressure against p = rho g (H - y), H = the free-surface
+    level of the same output. Returns {"hydro_rms_error": RMS over liquid particles and outputs of
+    (p - rho g (H - y)) / (rho g H), "hydro_floor_ratio": mean of p / (rho g (H - y)) over the floor row
+    (y < l0) minus 1, "hydro_floor_scatter": the floor row's spatial standard deviation of that ratio,
+    averaged over outputs, "hydro_outputs": outputs used}; None when not a still-water run."""
+    if not is_still_water(run):
+        return None
+    cfg = run.config
+    l0 = float(cfg["domain"]["particle_spacing"])
+    rho = float((cfg.get("fluid") or {}).get("density", 1000.0))
+    rho_g = rho * _gravity(cfg)
+    t_end = float(run.diagnostics["t"].max())
+    snaps = particle_snapshots(run, 0.5 * t_end if t_from is None else t_from)
+    if not snaps:
+        return None
+    sq, ratios, scatter = [], [], []
+    for _, s in snaps:
+        liquid = s["type"] == 0
+        pos, p = s["pos"][liquid], s["pressure"][liquid]
+        H = free_surface_level(pos, l0)
+        sq.append(np.mean(((p - rho_g * (H - pos[:, 1])) / (rho_g * H)) ** 2))
+        floor = pos[:, 1] < l0
+        r = p[floor] / (rho_g * (H - pos[floor, 1]))
+        ratios.append(r.mean())
+        scatter.append(r.std())
+    return {"hydro_rms_error": float(math.sqrt(np.mean(sq))), "hydro_floor_ratio": float(np.mean(ratios) - 1.0),
+            "hydro_floor_scatter": float(np.mean(scatter)), "hydro_outputs": len(snaps)}
+
+
+def _single_body(run: RunData) -> Optional[dict]:
+    """(x, y, t of the one cylinder, rho_s / rho_l) of a run with liquid and exactly one cylinder."""
+    cfg = run.config
+    if run.cylinders is None or not run.has_fluid or len(np.unique(run.cylinders["id"])) != 1:
+        return None
+    c = run.cylinders
+    order = np.argsort(c["t"], kind="stable")
+    s = float(cfg["solids"].get("density", 2700.0)) / float(cfg["fluid"].get("density", 1000.0))
+    return {"t": c["t"][order], "x": c["x"][order], "y": c["y"][order], "s": s}
+
+
+def floating_figures(run: RunData, window: float = 0.2) -> Optional[dict]:
+    """For one cylinder lighter than the liquid: its mean draft over the last ``window`` seconds, (H - (y - R))
+    / R with H the free-surface level away from the disk (|x - x_c| > 3 R) in the last output, against the
+    Archimedes draft of its density ratio (``validation.archimedes_draft``). Returns {"draft_R",
+    "draft_expected_R", "draft_error_R" (draft - expected, in R), "heave_R" (max - min of y over the window,
+    in R)}; None when not applicable."""
+    from .validation import archimedes_draft
+
+    b = _single_body(run)
+    if b is None or b["s"] >= 1.0:
+        return None
+    R = 0.5 * run.diameter
+    l0 = float(run.config["domain"]["particle_spacing"])
+    snaps = particle_snapshots(run, float(run.diagnostics["t"].max()) - 1e-9)
+    if not snaps:
+        return None
+    t, s = snaps[-1]
+    xc = float(np.interp(t, b["t"], b["x"]))
+    level = free_surface_level(s["pos"][s["type"] == 0], l0, (xc - 3 * R, xc + 3 * R))
+    last = b["t"] >= b["t"][-1] - window - 1e-12
+    draft = (level - (float(b["y"][last].mean()) - R)) / R
+    expected = archimedes_draft(b["s"])
+    return {"draft_R": float(draft), "draft_expected_R": float(expected), "draft_error_R": float(draft - expected),
+            "heave_R": float(np.ptp(b["y"][last]) / R)}
+
+
+def settling_figures(run: RunData, nu: Optional[float] = None) -> Optional[dict]:
+    """For one cylinder heavier than the liquid: the terminal speed U [m/s], the slope of a straight-line fit of
+    y(t) while its centre is between 5 D and 3 D above the floor (as ``validation.settling_cylinder``), the
+    drag coefficient C_D = 2 (s - 1) g (pi D / 4) / U^2 and Re = U D / nu. None when not applicable or when
+    fewer than three outputs fall in that window."""
+    b = _single_body(run)
+    if b is None or b["s"] <= 1.0:
+        return None
+    D = run.diameter
+    window = (b["y"] <= 5.0 * D) & (b["y"] >= 3.0 * D)
+    if window.sum() < 3:
+        return None
+    U = -float(np.polyfit(b["t"][window], b["y"][window], 1)[0])
+    if nu is None:
+        nu = float(run.config["fluid"].get("kinematic_viscosity", 1.0e-6))
+    g = _gravity(run.config)
+    cd = 2.0 * (b["s"] - 1.0) * g * math.pi * D / 4.0 / U ** 2 if U > 0 else float("nan")
+    return {"terminal_speed": U, "drag_coefficient": float(cd), "reynolds": U * D / nu if nu > 0 else float("inf")}
+
+
 __all__ = ["clusters", "wall_gaps", "wall_counts", "nearest_index", "read_csv_columns", "RunData", "RunDataError",
-           "load_run", "figures", "front_against_martin_moyce", "SNAPSHOT_TIMES", "RIGHT_WALL_D", "LEFT_WALL_D"]
+           "load_run", "figures", "front_against_martin_moyce", "particle_snapshots", "free_surface_level",
+           "is_still_water", "hydrostatic_figures", "floating_figures", "settling_figures", "SNAPSHOT_TIMES", "RIGHT_WALL_D", "LEFT_WALL_D"]

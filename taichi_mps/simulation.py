@@ -212,19 +212,23 @@ class Simulation:
         u_ref = sqrt(2 g H) (``time.reference_speed``) is the speed a free surface can reach falling from
         the top of the fluid; without this floor CMPS-HS is unstable once dt exceeds ~0.3 l0 / (1 m/s)
         while the flow is still slow (measured: dam break with l0 = a/40 blows up at dt = 1e-3 s).
-        Explicit viscosity adds dt <= VISCOUS_DT_FACTOR l0^2 / nu (taichi_mps.limits)."""
+        Explicit viscosity adds dt <= VISCOUS_DT_FACTOR l0^2 / nu (taichi_mps.limits).
+
+        Landing on ``t_limit`` (the next output time): the remaining time is cut into n = ceil(remaining / dt)
+        equal steps, so no step is much shorter than its neighbours. The pressure's 1/dt and 1/dt^2 source
+        terms amplify the velocity-divergence noise in a short step: with the old rule (the last one or two
+        steps shortened) the still column (cases/hydrostatic.yaml, l0 = 5 mm, t in [1, 2] s) read a floor
+        pressure of 1.54 rho g (H - y) at the output times (CMPS-HS; 1.28 standard) and a step-to-step std of
+        0.36 (0.30); with equal steps 0.93 (1.03) and 0.23 (0.13)."""
         tc = self.case.time
         dt = tc.dt_max
         if self.fluid is not None:
             dt = min(dt, tc.courant * self.l0 / max(self.max_speed, self.reference_speed), self.viscous_dt)
         if self.fluid is None and self.dem is not None:
             dt = min(dt, self.dem.stable_dt())
-        if t_limit is not None:
+        if t_limit is not None:   # n equal steps to t_limit, none longer than dt (see the docstring)
             remaining = t_limit - self.t
-            if remaining <= dt * (1.0 + 1e-9):
-                dt = remaining
-            elif remaining < 2.0 * dt:
-                dt = 0.5 * remaining
+            dt = remaining / max(1, math.ceil(remaining / dt * (1.0 - 1e-9)))
         if not dt >= tc.dt_min and (t_limit is None or t_limit - self.t > tc.dt_min):
             raise SimulationDiverged(f"time step {dt:.3g} s fell below time.dt_min = {tc.dt_min:g} s at t = {self.t:.6g} s "
                                      f"(max speed {self.max_speed:.3g} m/s): the run is unstable")

@@ -51,11 +51,17 @@ KNOWN_AXES = {"l0": "domain.particle_spacing", "scheme": "mps.scheme", "model": 
               "tolerance": "mps.pressure_solver.tolerance", "precision": "backend.precision",
               "stiffness": "solids.contact.normal_stiffness"}
 STDERR_LINES = 20
+# the Pareto figure's error, by kind of run: dam break, still water, floating disk, settling disk, cylinders
+ERROR_METRICS = ("front_rms_delay", "hydro_rms_error", "draft_error_R", "terminal_speed_vs_finest",
+                 "x_rms_vs_finest_D")
+RELATIVE_ERRORS = ("terminal_speed_vs_finest", "x_rms_vs_finest_D")   # 0 for the finest run by definition
 # fixed leading columns of the results table (metrics follow)
 COLUMNS = ["case", "status", "exit_code", "error", "run_id", "l0", "scheme", "model", "tolerance", "precision",
            "stiffness", "t_end", "t_reached", "particles", "steps", "wall_s", "loop_wall_s", "particle_steps_per_s",
            "peak_rss_mb", "ppe_iterations_mean", "front_rms_raw", "front_rms_delay", "front_delay_T",
-           "x_rms_vs_finest_m", "x_rms_vs_finest_D", "finest_case", "error_metric", "overrides"]
+           "x_rms_vs_finest_m", "x_rms_vs_finest_D", "hydro_rms_error", "hydro_floor_ratio", "hydro_floor_scatter",
+           "draft_R", "draft_expected_R", "draft_error_R", "heave_R", "terminal_speed", "drag_coefficient",
+           "reynolds", "terminal_speed_vs_finest", "finest_case", "error_metric", "error_kind", "overrides"]
 
 
 class GridError(Exception):
@@ -219,7 +225,8 @@ def run_case(spec: dict) -> dict:
 def measure(run_dir: Path, times) -> dict:
     """Figures of a run folder: configuration, cost and error metrics (see the module docstring)."""
     import numpy as np
-    from taichi_mps.analysis import clusters, figures, front_against_martin_moyce, load_run
+    from taichi_mps.analysis import (figures, floating_figures, front_against_martin_moyce, hydrostatic_figures,
+                                     load_run, settling_figures)
 
     r = load_run(run_dir)
     c, d = r.config, r.diagnostics
@@ -245,6 +252,8 @@ def measure(run_dir: Path, times) -> dict:
     if mm is not None:
         out["front_rms_raw"], out["front_rms_delay"], out["front_delay_T"] = (
             mm["rms_raw"], mm["rms_delay"], mm["delay_T"])
+    for extra in (hydrostatic_figures, floating_figures, settling_figures):   # None where not applicable
+        out.update(extra(r) or {})
     if r.cylinders is not None:
         for t, f in figures(r, times).items():
             out[f"groups_{t:g}s"] = f["n_groups"]
@@ -302,6 +311,28 @@ def _finest_comparison(rows: list[dict], compare_time: float) -> None:
             r["x_rms_vs_finest_D"] = rms / r["diameter"]
 
 
+def _terminal_speed_convergence(rows: list[dict]) -> None:
+    """|U - U_finest| / U_finest: the terminal speed against the finest run (smallest l0) of the same model
+    with the other axes equal (or, when there is none, of the same model)."""
+    have = [r for r in rows if r.get("status") == "done" and r.get("terminal_speed")]
+    for r in have:
+        others = {k: v for k, v in r.items() if k.startswith("axis_") and k != "axis_l0"}
+        same = [q for q in have if q.get("model") == r.get("model")
+                and all(q.get(k) == v for k, v in others.items())] or \
+               [q for q in have if q.get("model") == r.get("model")]
+        finest = min(same, key=lambda q: (q["l0"], q["case"]))
+        r["terminal_speed_vs_finest"] = abs(r["terminal_speed"] - finest["terminal_speed"]) / finest["terminal_speed"]
+        r["finest_case"] = finest["case"]
+
+
+def assign_error(rows: list[dict]) -> None:
+    """One error number per configuration for the Pareto figure: ``error_metric`` = |the first of
+    ERROR_METRICS the row has|, ``error_kind`` = its name (None, None when it has none)."""
+    for r in rows:
+        kind = next((k for k in ERROR_METRICS if r.get(k) is not None), None)
+        r["error_metric"], r["error_kind"] = (abs(r[kind]), kind) if kind else (None, None)
+
+
 def build_table(specs: list[dict], compare_time: float) -> list[dict]:
     rows = []
     for s in specs:
@@ -310,8 +341,8 @@ def build_table(specs: list[dict], compare_time: float) -> list[dict]:
                                            **{f"axis_{k}": v for k, v in s["axes"].items()},
                                            "overrides": " ".join(s["overrides"])})
     _finest_comparison(rows, compare_time)
-    for r in rows:   # one error number per configuration for the Pareto figure
-        r["error_metric"] = r.get("front_rms_delay", r.get("x_rms_vs_finest_D"))
+    _terminal_speed_convergence(rows)
+    assign_error(rows)
     return rows
 
 
@@ -369,7 +400,7 @@ def plot_pareto(rows: list[dict], path: Path, compare_time: float = 0.3) -> bool
     from taichi_mps.io.output import atomic_path
 
     done = [r for r in rows if r.get("status") == "done" and r.get("error_metric") is not None and r.get("wall_s")]
-    refs = [r for r in done if r.get("front_rms_delay") is None and r.get("finest_case") == r["case"]]
+    refs = [r for r in done if r.get("error_kind") in RELATIVE_ERRORS and r.get("finest_case") == r["case"]]
     pts = [r for r in done if all(r is not q for q in refs)]
     fig, ax = plt.subplots(figsize=(7.5, 5.0), dpi=100)
     if not pts:
@@ -407,10 +438,14 @@ def plot_pareto(rows: list[dict], path: Path, compare_time: float = 0.3) -> bool
         ax.xaxis.set_minor_formatter(ScalarFormatter())
         ax.tick_params(axis="x", which="minor", labelsize=7)
         ax.legend(fontsize=7)
-    dam = any(r.get("front_rms_delay") is not None for r in pts)
+    kinds = sorted({r["error_kind"] for r in pts}, key=ERROR_METRICS.index)
+    labels = {"front_rms_delay": "front RMS error vs Martin & Moyce (delay fitted) [-]",
+              "hydro_rms_error": "still water: RMS of (p - rho g (H - y)) / (rho g H) [-]",
+              "draft_error_R": "floating disk: |draft - Archimedes draft| [R]",
+              "terminal_speed_vs_finest": "settling disk: |U - U_finest| / U_finest [-]",
+              "x_rms_vs_finest_D": f"RMS of sorted cylinder x at {compare_time:g} s\nvs the finest run of the model [D]"}
     ax.set_xlabel("wall time of the case [s] (subprocess, Taichi start-up and compilation included)")
-    ax.set_ylabel("front RMS error vs Martin & Moyce (delay fitted) [-]" if dam else
-                  f"RMS of sorted cylinder x at {compare_time:g} s\nvs the finest run of the model [D]")
+    ax.set_ylabel("\n".join(labels[k] for k in kinds) if kinds else "error")
     ax.set_title("Error against cost per configuration", fontsize=10)
     ax.grid(alpha=0.3, which="both")
     fig.tight_layout()
