@@ -142,6 +142,8 @@ class OutputConfig:
     frames: FramesConfig = _sub(FramesConfig)
     checkpoint_every: int = _num(10, ge=0, doc="checkpoint every N outputs (0: only at the end/Ctrl-C)")
     progress: bool = True
+    probe_interval: Optional[float] = _num(None, gt=0.0, doc="probes.csv: a row every this much simulated "
+                                           "time [s] (the first step at or after each multiple); null: every step")
 
 
 @dataclass(frozen=True)
@@ -193,6 +195,29 @@ class GateConfig:
 
 
 @dataclass(frozen=True)
+class ProbeConfig:
+    """A sensor sampled into probes.csv (taichi_mps.fluid.probes): ``pressure`` [Pa] and ``velocity``
+    [m/s] (columns NAME_u, NAME_v) at ``position`` [x, y] [m]; ``elevation``: free-surface height [m] of
+    a wave gauge at ``x`` [m]."""
+    name: str
+    kind: Literal["pressure", "elevation", "velocity"]
+    position: Optional[tuple[float, float]] = _num(None, doc="[x, y] [m] (pressure, velocity)")
+    x: Optional[float] = _num(None, doc="gauge abscissa [m] (elevation)")
+
+
+PROBE_KEYS = {"pressure": "position", "velocity": "position", "elevation": "x"}   # the key each kind needs
+PROBE_NAME_RE = r"^[A-Za-z_][A-Za-z0-9_]{0,63}$"   # a CSV column (and Python/pandas identifier) name
+
+
+def probe_columns(probes) -> list[str]:
+    """The probes.csv columns after ``t``: NAME, or NAME_u and NAME_v for a velocity probe."""
+    cols = []
+    for p in probes:
+        cols += [f"{p.name}_u", f"{p.name}_v"] if p.kind == "velocity" else [p.name]
+    return cols
+
+
+@dataclass(frozen=True)
 class CouplingConfig:
     model: Literal["two_fluid", "overlap_single", "overlap_mixed"] = "overlap_mixed"
     overlap_fraction: Literal["exact", "ramp"] = "exact"   # overlap models: circle-cell area or distance ramp
@@ -210,6 +235,7 @@ class CaseConfig:
     coupling: Optional[CouplingConfig] = None
     gates: list[GateConfig] = _num([])
     gravity: tuple[float, float] = (0.0, -9.81)
+    probes: list[ProbeConfig] = _num([])
     output: OutputConfig = _sub(OutputConfig)
 
     @property
@@ -225,6 +251,8 @@ class CaseConfig:
         d.pop("output", None)
         d.pop("name", None)
         d["time"].pop("end", None)
+        if not d.get("probes"):
+            d.pop("probes", None)   # no probes: the digest of a case is what it was before probes existed
         return d
 
     def digest(self) -> str:
@@ -459,6 +487,7 @@ def _check_case(case: CaseConfig, errors: list[str]):
                 if b.x[0] < g.x + thick - 1e-9 and b.x[1] > g.x + 1e-9 and b.y[0] < g.height - 1e-9:
                     errors.append(f"fluid.blocks[{i}]: overlaps the plate of gates[{gi}] "
                                   f"(x in [{g.x}, {g.x + thick:.4g}], y < {g.height})")
+    _check_probes(case, errors)
     if case.coupling is not None and (case.fluid is None or case.solids is None):
         missing = "fluid" if case.fluid is None else "solids"
         errors.append(f"coupling: a solid-liquid interaction model needs both 'fluid' and 'solids'; "
@@ -475,6 +504,45 @@ def _check_case(case: CaseConfig, errors: list[str]):
                 break
     from .limits import check_limits
     check_limits(case, errors)
+
+
+def _check_probes(case: CaseConfig, errors: list[str]):
+    """Probes: the key its kind needs and no other, inside the tank, unique CSV-safe names."""
+    import re
+
+    if case.probes and case.fluid is None:
+        errors.append("probes: probes read the liquid; this case has no 'fluid' section")
+        return
+    W, H = case.domain.tank.width, case.domain.tank.height
+    seen: dict[str, str] = {"t": "the time column"}
+    for i, p in enumerate(case.probes):
+        key = f"probes[{i}]"
+        if p is None:
+            continue
+        need = PROBE_KEYS.get(p.kind)
+        if need is None:
+            continue   # the kind itself was reported
+        for k in ("position", "x"):
+            if k == need and getattr(p, k) is None:
+                errors.append(f"{key}.{k}: required for a {p.kind} probe")
+            elif k != need and getattr(p, k) is not None:
+                errors.append(f"{key}.{k}: not a key of a {p.kind} probe (it takes {need})")
+        if p.position is not None and need == "position":
+            x, y = p.position
+            if not (-1e-12 <= x <= W + 1e-12 and -1e-12 <= y <= H + 1e-12):
+                errors.append(f"{key}.position: [{x:g}, {y:g}] lies outside the tank [0, {W:g}] x [0, {H:g}] "
+                              "(a sensor on a wall face sits on the face: x = 0, x = width or y = 0)")
+        if p.x is not None and need == "x" and not (-1e-12 <= p.x <= W + 1e-12):
+            errors.append(f"{key}.x: {p.x:g} lies outside the tank [0, {W:g}]")
+        if not re.match(PROBE_NAME_RE, p.name):
+            errors.append(f"{key}.name: {p.name!r} is not a valid column name (letters, digits and _, "
+                          "starting with a letter or _, at most 64 characters)")
+            continue
+        for col in probe_columns([p]):
+            if col in seen:
+                errors.append(f"{key}.name: {p.name!r} gives the column {col!r}, which {seen[col]} has already")
+            else:
+                seen[col] = f"probes[{i}] ({p.name})"
 
 
 # ---------------------------------------------------------------------------------------------

@@ -9,6 +9,7 @@ Output folder layout::
     particles.vtu.series   ParaView index of vtu/particles_NNNNNN.vtu
     cylinders.vtu.series   (solids) ParaView index of vtu/cylinders_NNNNNN.vtu, radius as point data
     cylinders.csv          (solids) id, t, x, y, angle, u, v, omega per output time
+    probes.csv             (probes) t and one column per probe, every step or output.probe_interval
     frames/frame_NNNNNN.png   annotated (colour bar, time, axes in m); taichi-mps frames re-renders them
     checkpoints/checkpoint_stepNNNNNNNNN.npz   every output.checkpoint_every outputs, at the end and on Ctrl-C
 
@@ -26,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .config import CaseConfig, ConfigError, dump_case
+from .config import CaseConfig, ConfigError, dump_case, probe_columns
 from .geometry import FLUID
 from .io import rundir
 from .io.output import (CheckpointError, CsvLog, VtuSeries, atomic_write_bytes, atomic_write_text, load_checkpoint,
@@ -219,6 +220,9 @@ class Runner:
         self.cyl_csv = (CsvLog(self.out / "cylinders.csv",
                                CYLINDER_COLUMNS + (HYDRO_COLUMNS if sim.coupling is not None else []))
                         if sim.dem is not None else None)
+        self.probe_csv = (CsvLog(self.out / "probes.csv", ["t"] + probe_columns(case.probes))
+                          if sim.probes is not None else None)
+        self._probe_next = -math.inf   # the next time a probe row is due
         self.renderer = self._make_renderer() if case.output.frames.enabled else None
 
         out_index = 0
@@ -235,6 +239,9 @@ class Runner:
                 self.csv.truncate_after(sim.t)
                 if self.cyl_csv is not None:
                     self.cyl_csv.truncate_after(sim.t)
+                if self.probe_csv is not None:
+                    self.probe_csv.truncate_after(sim.t)   # its row at sim.t is kept: the next is after it
+                    self._probe_next = self._next_probe_time(sim.t)
                 removed = rundir.drop_after(self.out, out_index, sim.steps)
                 if removed:
                     log.warning("restart of run %s at t = %.6g s: removed %d files of this run written after the "
@@ -246,9 +253,11 @@ class Runner:
                 atomic_write_text(self.out / "checkpoints" / "latest.txt", ck.name + "\n")
                 self.last_checkpoint = (ck, sim.t)
             else:   # a new folder: its first output is the checkpoint's state
+                self.sample_probes()
                 self.write_output(out_index)
             log.info("restarted from %s at t = %.6g s (step %d)", self.restart, sim.t, sim.steps)
         else:
+            self.sample_probes()
             self.write_output(out_index)
         self.wall0 = _time.perf_counter()
         t_end = case.time.end
@@ -270,6 +279,8 @@ class Runner:
                     t_next = next_output_time(sim.t, interval, t_end)
                     while sim.t < t_next - 1e-12:
                         sim.step(t_next)
+                        if self.probe_csv is not None and sim.t >= self._probe_next - 1e-12:
+                            self.sample_probes()
                         progress.update(sim.t, sim.steps, self._progress_extra())
                         if self._stop_requested:
                             raise KeyboardInterrupt
@@ -310,6 +321,8 @@ class Runner:
             self.csv.close()
             if self.cyl_csv is not None:
                 self.cyl_csv.close()
+            if self.probe_csv is not None:
+                self.probe_csv.close()
             if self.renderer is not None:
                 self.renderer.close()
         return code
@@ -346,6 +359,20 @@ class Runner:
             self.vrange = default_vrange(fr.color_by, case.fluid.density, math.hypot(*case.gravity),
                                          self.sim.fluid_top)
         return FrameRenderer(fr.size, fr.view, fr.color_by, base_box=tank, particle_spacing=l0)
+
+    def _next_probe_time(self, t: float) -> float:
+        """The time the probe row after one at ``t`` is due: the next step (no output.probe_interval) or the
+        first multiple of the interval after t (a function of t alone, so a restart samples the same times)."""
+        interval = self.case.output.probe_interval
+        return -math.inf if interval is None else next_output_time(t, interval, math.inf)
+
+    def sample_probes(self):
+        """Append a probes.csv row at the current time (flushed at the next output time)."""
+        if self.probe_csv is None:
+            return
+        sim = self.sim
+        self.probe_csv.append(dict(zip(self.probe_csv.columns, [sim.t] + sim.probes.sample())), flush=False)
+        self._probe_next = self._next_probe_time(sim.t)
 
     def write_output(self, index: int):
         sim = self.sim
@@ -396,6 +423,8 @@ class Runner:
             p = sim.momentum()
             row.update({"momentum_x": p[0], "momentum_y": p[1], "coupling_share": sim.coupling_share()})
         self.csv.append(row)
+        if self.probe_csv is not None:
+            self.probe_csv.flush()
         if self.renderer is not None:
             path = self.out / "frames" / f"frame_{index:06d}.png"
             if sim.fluid is not None:

@@ -78,6 +78,7 @@ class Simulation:
         self.last_ppe = (0, 0.0)
         self.unconverged = 0   # PCG solves that hit max_iterations
         self.ps = None
+        self.probes = None    # taichi_mps.fluid.probes.Probes when the case has probes
         self.fluid = None
         self.solver = None
         self.dem = None
@@ -164,6 +165,11 @@ class Simulation:
             from .coupling import make_coupling
             self.coupling = make_coupling(self.coupling_model, self.fluid, self.dem, self.coupling_config,
                                           case.solids.density, int((types == FLUID).sum()), body_of)
+        if case.probes:
+            from .fluid.probes import Probes
+            faces = [(0, 0.0, 1.0), (0, round(d.tank.width / l0) * l0, -1.0), (1, 0.0, 1.0)]   # lattice faces
+            self.probes = Probes(self.ps, case.probes, radius=m.radius_gradient, density=case.fluid.density,
+                                 gravity=case.gravity, faces=faces)
         self.num_fluid = int((types == FLUID).sum())
         self.num_solid = int((types == SOLID).sum())
         self.num_wall = int((types == WALL).sum())

@@ -324,3 +324,142 @@ def zhang_groups(model: str, l0: float = 0.0025, threads: int = 2, times=(0.1, 0
         left, right = wall_counts(x, W, D)
         out[t] = {"groups": clusters(x, D), "left": left, "right": right}
     return out
+
+
+# ---------------------------------------------------------------------------------------------
+# Dam-break impact on a wall (Buchner 2002; Colagrossi & Landrini 2003)
+# ---------------------------------------------------------------------------------------------
+IMPACT_H = 0.6                   # column height [m] (cases/dam_break_impact.yaml)
+IMPACT_WINDOW = (2.7, 5.5)       # T range of the moving-average comparison (issue 11)
+IMPACT_AVERAGE = 0.2             # width of the centred moving average [T]
+IMPACT_THRESHOLD = 0.1           # arrival: first T where P = p/(rho g H) exceeds this
+
+
+def moving_average(T, P, width: float = IMPACT_AVERAGE, dT: float = 0.005, T_range=None):
+    """Centred moving average of width ``width`` of a signal P(T) sampled at any times: P is interpolated
+    linearly onto a uniform grid of step dT, then averaged over the grid points within +-width/2. Returns
+    (grid, average) over the grid points whose whole window lies inside the samples (or ``T_range``)."""
+    T, P = np.asarray(T, float), np.asarray(P, float)
+    lo, hi = (T[0], T[-1]) if T_range is None else T_range
+    grid = np.arange(lo, hi + 0.5 * dT, dT)
+    y = np.interp(grid, T, P)
+    k = int(round(0.5 * width / dT))
+    kernel = np.ones(2 * k + 1) / (2 * k + 1)
+    return grid[k:len(grid) - k], np.convolve(y, kernel, mode="valid")
+
+
+def arrival_time(T, P, threshold: float = IMPACT_THRESHOLD) -> float:
+    """First T at which P crosses ``threshold`` (linear interpolation between samples); NaN if never."""
+    T, P = np.asarray(T, float), np.asarray(P, float)
+    above = np.nonzero(P > threshold)[0]
+    if not len(above):
+        return float("nan")
+    i = int(above[0])
+    if i == 0:
+        return float(T[0])
+    return float(T[i - 1] + (threshold - P[i - 1]) / (P[i] - P[i - 1]) * (T[i] - T[i - 1]))
+
+
+def compare_impact(T, P, T_ref=None, P_ref=None) -> dict:
+    """The figures of issue 11 for a P1 record (T, P) against Buchner's (default: the shipped data):
+    arrival times (first crossing of P = 0.1, raw signals), the largest difference of the 0.2-T moving
+    averages over T in [2.7, 5.5] (in rho g H), and the peaks of the averages and their ratio."""
+    if T_ref is None:
+        T_ref, P_ref = read_buchner_p1()
+    # before its first sample the experiment is dry (P = 0): pad it so both averages cover T from 0
+    T_ref = np.concatenate([[0.0], [T_ref[0] - 1e-6], T_ref])
+    P_ref = np.concatenate([[0.0, 0.0], P_ref])
+    g_ref, a_ref = moving_average(T_ref, P_ref)
+    g_sim, a_sim = moving_average(T, P)
+    lo, hi = IMPACT_WINDOW
+    grid = np.arange(lo, hi + 1e-9, 0.01)
+    diff = np.interp(grid, g_sim, a_sim) - np.interp(grid, g_ref, a_ref)
+    end = min(g_sim[-1], g_ref[-1])
+    peak_sim = float(a_sim[g_sim <= end].max())
+    peak_ref = float(a_ref[g_ref <= end].max())
+    t_sim, t_ref = arrival_time(T, P), arrival_time(T_ref, P_ref)
+    return {"arrival": t_sim, "arrival_ref": t_ref, "arrival_error": t_sim - t_ref,
+            "average_max_error": float(np.abs(diff).max()), "average_rms_error": float(np.sqrt(np.mean(diff ** 2))),
+            "average_max_error_at": float(grid[np.argmax(np.abs(diff))]),
+            "peak": peak_sim, "peak_ref": peak_ref, "peak_ratio": peak_sim / peak_ref,
+            "average": (g_sim, a_sim), "average_ref": (g_ref, a_ref)}
+
+
+def dam_break_impact(n: float = 40, mps: dict | None = None, threads: int = 2, T_end: float = 6.0,
+                     overrides: list[str] = ()) -> dict:
+    """cases/dam_break_impact.yaml at l0 = H/n run to T_end (T = t sqrt(g/H)), sensor P1 sampled every step.
+    Returns the record (T, P = p/(rho g H)), the comparison of :func:`compare_impact`, the step count and the
+    wall time of the time loop [s]."""
+    import time
+
+    from .config import load_case
+    from .simulation import Simulation
+
+    sets = [f"domain.particle_spacing={IMPACT_H / n!r}", f"backend.threads={threads}"]
+    sets += [f"mps.{k}={v}" for k, v in (mps or {}).items()]
+    case = load_case(Path(__file__).resolve().parents[1] / "cases" / "dam_break_impact.yaml", sets + list(overrides))
+    g = math.hypot(*case.gravity)
+    scale = math.sqrt(g / IMPACT_H)
+    rho_g_H = case.fluid.density * g * IMPACT_H
+    t_end = T_end / scale
+    sim = Simulation(case)
+    from .config import probe_columns
+    cols = probe_columns(case.probes)
+    ts, rows = [0.0], [sim.probes.sample()]
+    wall = time.perf_counter()
+    while sim.t < t_end - 1e-12:
+        sim.step(t_end)
+        ts.append(sim.t)
+        rows.append(sim.probes.sample())
+    wall = time.perf_counter() - wall
+    rows = np.array(rows)
+    T, P = np.array(ts) * scale, rows[:, cols.index("P1")] / rho_g_H
+    out = compare_impact(T, P)
+    out.update({"T": T, "P": P, "probes": {c: rows[:, k] for k, c in enumerate(cols)}, "steps": sim.steps,
+                "wall_s": wall, "l0": case.domain.particle_spacing, "particles": sim.ps.n,
+                "fluid_particles": sim.num_fluid})
+    return out
+
+
+def still_column_probes(mps: dict | None = None, T: float = 2.0, t_settle: float = 1.0, threads: int = 2) -> dict:
+    """Still column H = 0.1 m in a tank 0.1 m wide, l0 = 5 mm (cases/hydrostatic.yaml), with pressure probes
+    at mid-width at y = 0.025, 0.05, 0.075 m (``mid_*``), on the floor face (``floor``: y = 0) and on the left
+    wall face at y = 0.025 m (``wall``), a wave gauge at mid-width and one 2 l0 from the left wall, a probe
+    above the surface (``air``, y = 0.115 m: no fluid within 2.1 l0) and a velocity probe. Each probe is
+    sampled every step and averaged over (t_settle, T]. Returns {name: (time mean, expected)}: pressure
+    expected rho g (H - y), gauges H, air 0, velocity 0."""
+    from .simulation import Simulation
+
+    H, l0, W = 0.1, 0.005, 0.1
+    probes = [{"name": "mid_025", "kind": "pressure", "position": [0.05, 0.025]},
+              {"name": "mid_050", "kind": "pressure", "position": [0.05, 0.05]},
+              {"name": "mid_075", "kind": "pressure", "position": [0.05, 0.075]},
+              {"name": "floor", "kind": "pressure", "position": [0.05, 0.0]},
+              {"name": "wall", "kind": "pressure", "position": [0.0, 0.025]},
+              {"name": "air", "kind": "pressure", "position": [0.05, 0.115]},
+              {"name": "gauge_mid", "kind": "elevation", "x": 0.05},
+              {"name": "gauge_side", "kind": "elevation", "x": 2 * l0},
+              {"name": "vel", "kind": "velocity", "position": [0.05, 0.05]}]
+    case = case_from_dict({"backend": {"threads": threads},
+                           "domain": {"tank": {"width": W, "height": 0.12}, "particle_spacing": l0},
+                           "fluid": {"blocks": [{"x": [0.0, W], "y": [0.0, H]}]}, "mps": dict(mps or {}),
+                           "probes": probes, "time": {"end": T}})
+    sim = Simulation(case)
+    rho_g = case.fluid.density * math.hypot(*case.gravity)
+    rows = []
+    while sim.t < T - 1e-12:
+        sim.step(T)
+        if sim.t > t_settle:
+            rows.append(sim.probes.sample())
+    mean = np.mean(rows, axis=0)
+    out, k = {}, 0
+    for p in case.probes:
+        if p.kind == "velocity":
+            out[p.name] = (float(np.hypot(mean[k], mean[k + 1])), 0.0)
+            k += 2
+            continue
+        want = H if p.kind == "elevation" else (rho_g * (H - p.position[1]) if p.name != "air" else 0.0)
+        out[p.name] = (float(mean[k]), want)
+        k += 1
+    out["samples"] = len(rows)
+    return out

@@ -388,8 +388,9 @@ class CsvLog:
         return dropped
 
     # -- public ------------------------------------------------------------------------------
-    def append(self, row: Mapping[str, Any]) -> None:
-        """Write one row (missing columns are left empty; unknown keys are an error) and flush."""
+    def append(self, row: Mapping[str, Any], flush: bool = True) -> None:
+        """Write one row (missing columns are left empty; unknown keys are an error) and flush it
+        (``flush=False``: the caller calls :meth:`flush`, e.g. a row every step flushed at output times)."""
         unknown = [k for k in row if k not in self._colset]
         if unknown:
             raise ValueError(f"CsvLog {self.path}: unknown column(s) {unknown}; columns are {self.columns}")
@@ -404,7 +405,8 @@ class CsvLog:
         if self._f is None:
             raise ValueError(f"CsvLog {self.path}: append after close()")
         csv.writer(self._f, lineterminator="\n").writerow([_fmt(row.get(c)) for c in self.columns])
-        self._f.flush()
+        if flush:
+            self._f.flush()
         self._appended = True
         if tf is not None and not math.isnan(tf):
             self._last_t = tf if self._last_t is None else max(self._last_t, tf)
