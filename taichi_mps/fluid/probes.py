@@ -25,8 +25,9 @@ A probe that no fluid particle reaches (no fluid particle within R, or none in t
 pressure 0, velocity 0 and, for a gauge, the floor y = 0; never NaN.
 
 All probes are computed in one kernel launch per sample (one thread per probe, each a serial pass over
-the particles in index order: deterministic, and O(probes x particles), about 0.1 ms for 5 probes and
-20k particles on one core); only the (probes, 2) result comes back to the host.
+the particles in index order: deterministic, and O(probes x particles): measured 0.74 ms per sample for
+the 4 probes of cases/dam_break_impact.yaml at 10k particles, 0.7 % of its 111 ms step); only the
+(probes, 2) result comes back to the host.
 """
 
 import numpy as np
