@@ -244,6 +244,41 @@ def test_overwrite_clears_probes_csv(probe_runs, tmp_path):
     assert float(rows[-1][0]) <= 0.01 and len(rows) == 5   # header, t = 0 and three rows
 
 
+def test_a_killed_run_keeps_its_probe_rows(tmp_path):
+    """SIGKILL during a run: probes.csv holds complete rows, in time order, up to at least the output time
+    before the last diagnostics row (rows are flushed at every output time)."""
+    import subprocess
+    import sys
+    import time
+
+    from helpers import ENV
+
+    data = {**BASE, "time": {"end": 5.0}, "output": {**BASE["output"], "checkpoint_every": 0}}
+    case = tmp_path / "long.yaml"
+    case.write_text(yaml.safe_dump(data))
+    out = tmp_path / "out"
+    proc = subprocess.Popen([sys.executable, "-m", "taichi_mps", "run", str(case), "-o", str(out)], cwd=tmp_path,
+                            env=ENV, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline and proc.poll() is None:
+            diag = out / "diagnostics.csv"
+            if diag.exists() and len(read_rows(diag)) >= 5:   # header, t = 0 and three more outputs
+                break
+            time.sleep(0.05)
+        assert proc.poll() is None, "the run ended before it could be killed"
+        proc.kill()
+    finally:
+        proc.wait()
+    t_out = [float(r[0]) for r in read_rows(out / "diagnostics.csv")[1:]]
+    rows = read_rows(out / "probes.csv")
+    assert rows[0] == ["t", "P1", "G1", "V1_u", "V1_v"]
+    assert all(len(r) == 5 for r in rows[1:-1])      # the last line may be cut off by the kill
+    t = [float(r[0]) for r in rows[1:-1]]
+    assert t == sorted(t) and len(set(t)) == len(t)
+    assert t[-1] >= t_out[-2] - 1e-12
+
+
 # ---------------------------------------------------------------------------------------------
 # Dam-break impact: Buchner (2002), sensor P1
 # ---------------------------------------------------------------------------------------------
