@@ -206,7 +206,7 @@ class ProbeConfig:
 
 
 PROBE_KEYS = {"pressure": "position", "velocity": "position", "elevation": "x"}   # the key each kind needs
-PROBE_NAME_RE = r"^[A-Za-z_][A-Za-z0-9_]{0,63}$"   # a CSV column (and Python/pandas identifier) name
+PROBE_NAME_RE = r"[A-Za-z_][A-Za-z0-9_]{0,63}"   # a CSV column (and Python/pandas identifier) name
 
 
 def probe_columns(probes) -> list[str]:
@@ -522,11 +522,12 @@ def _check_probes(case: CaseConfig, errors: list[str]):
         need = PROBE_KEYS.get(p.kind)
         if need is None:
             continue   # the kind itself was reported
+        a = "an" if p.kind[0] in "aeiou" else "a"
         for k in ("position", "x"):
             if k == need and getattr(p, k) is None:
-                errors.append(f"{key}.{k}: required for a {p.kind} probe")
+                errors.append(f"{key}.{k}: required for {a} {p.kind} probe")
             elif k != need and getattr(p, k) is not None:
-                errors.append(f"{key}.{k}: not a key of a {p.kind} probe (it takes {need})")
+                errors.append(f"{key}.{k}: not a key of {a} {p.kind} probe (it takes {need})")
         if p.position is not None and need == "position":
             x, y = p.position
             if not (-1e-12 <= x <= W + 1e-12 and -1e-12 <= y <= H + 1e-12):
@@ -534,7 +535,7 @@ def _check_probes(case: CaseConfig, errors: list[str]):
                               "(a sensor on a wall face sits on the face: x = 0, x = width or y = 0)")
         if p.x is not None and need == "x" and not (-1e-12 <= p.x <= W + 1e-12):
             errors.append(f"{key}.x: {p.x:g} lies outside the tank [0, {W:g}]")
-        if not re.match(PROBE_NAME_RE, p.name):
+        if not re.fullmatch(PROBE_NAME_RE, p.name):
             errors.append(f"{key}.name: {p.name!r} is not a valid column name (letters, digits and _, "
                           "starting with a letter or _, at most 64 characters)")
             continue
