@@ -335,17 +335,16 @@ IMPACT_AVERAGE = 0.2             # width of the centred moving average [T]
 IMPACT_THRESHOLD = 0.1           # arrival: first T where P = p/(rho g H) exceeds this
 
 
-def moving_average(T, P, width: float = IMPACT_AVERAGE, dT: float = 0.005, T_range=None):
-    """Centred moving average of width ``width`` of a signal P(T) sampled at any times: P is interpolated
-    linearly onto a uniform grid of step dT, then averaged over the grid points within +-width/2. Returns
-    (grid, average) over the grid points whose whole window lies inside the samples (or ``T_range``)."""
+def moving_average(T, P, width: float = IMPACT_AVERAGE, dT: float = 0.005):
+    """Centred moving average of width ``width`` of a signal P(T) sampled at any times, on a uniform grid of
+    step dT: (I(T + width/2) - I(T - width/2)) / width with I the integral of the piecewise-linear P (every
+    sample counts with its share of time, whatever the step). Returns (grid, average) over the grid points
+    whose whole window lies inside the samples."""
     T, P = np.asarray(T, float), np.asarray(P, float)
-    lo, hi = (T[0], T[-1]) if T_range is None else T_range
-    grid = np.arange(lo, hi + 0.5 * dT, dT)
-    y = np.interp(grid, T, P)
-    k = int(round(0.5 * width / dT))
-    kernel = np.ones(2 * k + 1) / (2 * k + 1)
-    return grid[k:len(grid) - k], np.convolve(y, kernel, mode="valid")
+    integral = np.concatenate([[0.0], np.cumsum(0.5 * (P[1:] + P[:-1]) * np.diff(T))])
+    half = 0.5 * width
+    grid = np.arange(T[0] + half, T[-1] - half + 1e-12, dT)
+    return grid, (np.interp(grid + half, T, integral) - np.interp(grid - half, T, integral)) / width
 
 
 def arrival_time(T, P, threshold: float = IMPACT_THRESHOLD) -> float:

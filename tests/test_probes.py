@@ -292,12 +292,16 @@ def test_impact_case_ships_sensor_p1():
 
 
 def test_impact_comparison_of_the_experiment_with_itself():
-    """compare_impact of Buchner's record against itself: zero errors, the experiment's arrival T = 2.48."""
+    """compare_impact of Buchner's record against itself: zero errors, the experiment's arrival T = 2.48; the
+    moving average of a constant is that constant."""
     from taichi_mps.validation import compare_impact, read_buchner_p1
     T, P = read_buchner_p1()
     c = compare_impact(np.concatenate([[0.0, T[0] - 1e-6], T]), np.concatenate([[0.0, 0.0], P]))
     assert c["arrival_error"] == 0.0 and c["average_max_error"] < 1e-12 and c["peak_ratio"] == 1.0
     assert c["arrival_ref"] == pytest.approx(2.478, abs=0.005)
+    from taichi_mps.validation import moving_average
+    g, a = moving_average([0.0, 0.3, 0.31, 1.0], [0.5, 0.5, 0.5, 0.5])
+    assert g[0] == pytest.approx(0.1) and g[-1] <= 0.9 + 1e-9 and np.allclose(a, 0.5)
 
 
 @pytest.fixture(scope="module")
@@ -307,10 +311,10 @@ def impact():
 
 
 IMPACT_FIGURES = ("measured at H/l0 = 20, CMPS-HS: arrival T = 2.85 against 2.48 (+0.37); the moving average is "
-                  "0.65 rho g H below the experiment's at T = 2.75 (RMS 0.30 over [2.7, 5.5]). The water reaches "
+                  "0.66 rho g H below the experiment's at T = 2.75 (RMS 0.30 over [2.7, 5.5]). The water reaches "
                   "the wall at the experiment's time, but the run-up sheet over the sensor is 1-2 particles thick "
                   "(H/l0 = 30, T = 2.6-2.75: 2-6 fluid particles within 2.1 l0, n*/n0 0.4-0.9, all free surface, "
-                  "p = 0); H/l0 = 30 / 40 / 60: arrival +0.31 / +0.26 / +0.17, average 0.65 / 0.69 / 0.69 off "
+                  "p = 0); H/l0 = 30 / 40 / 60: arrival +0.31 / +0.26 / +0.17, average 0.65 / 0.69 / 0.67 off "
                   "(tools/bench_impact.py)")
 
 
@@ -330,9 +334,9 @@ def test_impact_moving_average_follows_the_experiment(impact):
 
 @pytest.mark.slow
 def test_impact_peak_of_the_average(impact):
-    """Issue 11: the peak of the 0.2-T moving average within 20 % of the experiment's (0.749 rho g H, the
-    second bump at T = 5.85). Measured at H/l0 = 20: 0.763 (1.02), the bump of the noisy record; not a sign
-    of agreement: H/l0 = 30 / 40 / 60 give 0.80 / 0.71 / 0.74 (README)."""
+    """Issue 11: the peak of the 0.2-T moving average within 20 % of the experiment's (0.750 rho g H, the
+    second bump at T = 5.85). Measured at H/l0 = 20: 0.773 (1.03), the bump of the noisy record; not a sign
+    of agreement: H/l0 = 30 / 40 / 60 give 0.80 / 0.69 / 0.74 (README)."""
     assert impact["peak_ratio"] == pytest.approx(1.0, abs=0.2)
 
 

@@ -2,6 +2,7 @@
 
     python tools/bench_impact.py                                  # H/l0 = 40, 60; cmps-hs and standard
     python tools/bench_impact.py --n 30 40 --schemes cmps-hs --threads 1 -o out/bench_impact
+    python tools/bench_impact.py --replot out/bench_impact     # table and plot again from the saved records
 
 Each run is ``taichi_mps.validation.dam_break_impact`` (P1 sampled every step). Prints the table of the figures
 of issue 11 (arrival of the impact: first crossing of P = 0.1 rho g H; the largest difference of the 0.2-T moving
@@ -26,6 +27,8 @@ def main(argv=None):
     ap.add_argument("--T-end", type=float, default=6.0, help="end of the run in T = t sqrt(g/H)")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("-o", "--out", default="out/bench_impact")
+    ap.add_argument("--replot", metavar="DIR", help="simulate nothing: recompute the figures, table and plot from "
+                                                    "DIR/impact.json and the impact_<scheme>_<n>.csv records there")
     args = ap.parse_args(argv)
 
     import matplotlib
@@ -34,16 +37,24 @@ def main(argv=None):
 
     from taichi_mps import validation as v
 
-    out = Path(args.out)
+    out = Path(args.replot or args.out)
     out.mkdir(parents=True, exist_ok=True)
     T_ref, P_ref = v.read_buchner_p1()
+    figures = ("arrival", "arrival_ref", "arrival_error", "average_max_error", "average_max_error_at",
+               "average_rms_error", "peak", "peak_ref", "peak_ratio")
     runs = []
-    for n in args.n:
+    if args.replot:
+        for old in json.loads((out / "impact.json").read_text()):
+            rec = np.loadtxt(out / f"impact_{old['scheme']}_{old['n']:g}.csv", delimiter=",", skiprows=1)
+            r = v.compare_impact(rec[:, 0], rec[:, 1])
+            r.update({"T": rec[:, 0], "P": rec[:, 1]})
+            fig = dict(old)
+            fig.update({k: r[k] for k in figures})
+            runs.append((fig, r))
+    for n in ([] if args.replot else args.n):
         for scheme in args.schemes:
             r = v.dam_break_impact(n, {"scheme": scheme}, threads=args.threads, T_end=args.T_end)
-            fig = {k: r[k] for k in ("arrival", "arrival_ref", "arrival_error", "average_max_error",
-                                     "average_max_error_at", "average_rms_error", "peak", "peak_ref", "peak_ratio",
-                                     "steps", "wall_s", "l0", "particles", "fluid_particles")}
+            fig = {k: r[k] for k in figures + ("steps", "wall_s", "l0", "particles", "fluid_particles")}
             fig.update({"n": n, "scheme": scheme})
             runs.append((fig, r))
             np.savetxt(out / f"impact_{scheme}_{n:g}.csv", np.stack([r["T"], r["P"]], 1), delimiter=",",
@@ -74,7 +85,7 @@ def main(argv=None):
         ax.grid(alpha=0.3)
     axes[0, 0].legend(fontsize=7, loc="upper left")
     axes[-1, 0].set_xlabel("T = t sqrt(g / H)")
-    axes[-1, 0].set_xlim(1.5, args.T_end)
+    axes[-1, 0].set_xlim(1.5, max(r["T"][-1] for _, r in runs))
     fig.tight_layout()
     fig.savefig(out / "impact.png", dpi=90)
     print(f"\nwrote {out / 'impact.png'}, {out / 'impact.json'}")
