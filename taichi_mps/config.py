@@ -85,11 +85,12 @@ class FluidConfig:
 
 @dataclass(frozen=True)
 class PressureSolverConfig:
-    method: Literal["pcg", "direct"] = "pcg"
+    method: Literal["pcg", "direct", "amg", "auto"] = "pcg"   # amg: needs the extra 'amg' (pyamg)
     tolerance: float = _num(1.0e-8, gt=0.0, lt=1.0, doc="relative residual |b-Ax|/|b|")
     max_iterations: int = _num(2000, ge=1)
     warm_start: bool = True
     preconditioner: Literal["mic", "jacobi"] = "mic"
+    amg_rebuild_every: int = _num(1, ge=1, doc="amg: steps between rebuilds of the multigrid hierarchy")
 
 
 @dataclass(frozen=True)
@@ -388,6 +389,15 @@ def _check_case(case: CaseConfig, errors: list[str]):
     if case.fluid is None and case.solids is None:
         errors.append("<case>: nothing to simulate: give a 'fluid' section, a 'solids' section, or both")
     m = case.mps
+    if m.pressure_solver.method == "amg":
+        import importlib.util
+        amg_available = lambda: all(importlib.util.find_spec(m) for m in ("pyamg", "scipy"))  # noqa: E731
+        if case.backend.arch != "cpu":
+            errors.append(f"mps.pressure_solver.method: 'amg' runs on the CPU backend only (backend.arch is "
+                          f"{case.backend.arch}); use 'pcg'")
+        elif not amg_available():
+            errors.append("mps.pressure_solver.method: 'amg' needs pyamg and scipy, which are not installed "
+                          "(pip install -e '.[amg]'), or use 'pcg'")
     if m.radius_laplacian < m.radius_gradient:
         errors.append(f"mps.radius_laplacian: {m.radius_laplacian} must be >= mps.radius_gradient ({m.radius_gradient})")
     t = case.time

@@ -49,6 +49,32 @@ def spacing_for(total: int) -> float:
     return round(math.sqrt(lo * hi), 6)
 
 
+class LaunchCounter:
+    """Counts Taichi kernel launches by kernel name (wraps ``Kernel.launch_kernel``; a dict increment per
+    launch, ~0.1 us against the ~18 us a launch costs). Reading or writing a field element from Python
+    (``field[None]``) is a launch too (Taichi's accessor kernels); those are counted as ``<field access>``."""
+
+    def __init__(self):
+        from taichi.lang import kernel_impl
+        self.counts: dict[str, int] = {}
+        self.active = False
+        orig = kernel_impl.Kernel.launch_kernel
+        counter = self
+
+        def launch_kernel(kernel, *args, **kwargs):
+            if counter.active:
+                name = getattr(kernel.func, "__name__", "?")
+                if name.startswith(("snode_", "ndarray_", "ext_arr", "fill_", "tensor_to_", "vector_to_",
+                                    "matrix_to_", "ext_arr_to_", "clear_")):
+                    name = "<field access> " + name
+                counter.counts[name] = counter.counts.get(name, 0) + 1
+            return orig(kernel, *args, **kwargs)
+        kernel_impl.Kernel.launch_kernel = launch_kernel
+
+    def per_step(self, steps: int) -> dict:
+        return {k: v / steps for k, v in sorted(self.counts.items(), key=lambda kv: -kv[1])}
+
+
 def worker(cfg: dict) -> dict:
     import numpy as np
     import taichi as ti
@@ -56,25 +82,49 @@ def worker(cfg: dict) -> dict:
     from taichi_mps.config import load_case
     from taichi_mps.simulation import Simulation
 
+    launches = LaunchCounter()
+    if cfg.get("profile"):   # per-task (parallel loop) counts and times from Taichi's kernel profiler
+        _init = ti.init
+        ti.init = lambda *a, **k: _init(*a, **{**k, "kernel_profiler": True})
     overrides = [f"domain.particle_spacing={cfg['spacing']}", f"mps.scheme={cfg['scheme']}",
                  f"mps.pressure_solver.method={cfg['solver']}", f"backend.threads={cfg['threads']}",
                  f"mps.pressure_solver.tolerance={cfg['tolerance']}",
+                 f"backend.precision={cfg.get('precision', 'f64')}",
                  f"mps.pressure_solver.preconditioner={cfg.get('preconditioner', 'mic')}"]
+    overrides += cfg.get("set", [])
     case = load_case(ROOT / "cases" / "dam_break.yaml", overrides)
     t0 = time.perf_counter()
     sim = Simulation(case)
-    for _ in range(cfg["warmup"]):
+    t_init = time.perf_counter() - t0
+    t1 = time.perf_counter()
+    sim.step()   # compiles (or loads from the offline cache) every kernel of the step
+    ti.sync()
+    t_first = time.perf_counter() - t1
+    for _ in range(cfg["warmup"] - 1):
         sim.step()
     ti.sync()
     t_setup = time.perf_counter() - t0
     n = cfg["steps"]
     its = []
+    launches.active = True
     t0 = time.perf_counter()
     for _ in range(n):
         sim.step()
         its.append(sim.last_ppe[0])
     ti.sync()
     wall = time.perf_counter() - t0
+    launches.active = False
+    profile = None
+    if cfg.get("profile"):
+        ti.profiler.clear_kernel_profiler_info()
+        for _ in range(n):
+            sim.step()
+        ti.sync()
+        prof = ti.profiler.kernel_profiler._ti_kernel_profiler
+        prof._update_records()
+        prof._count_statistics()
+        profile = {name: {"tasks_per_step": r.counter / n, "ms_per_step": r.total_time / n}
+                   for name, r in sorted(prof._statistical_results.items(), key=lambda kv: -kv[1].total_time)}
     sim.timing = True
     for k in sim.phase_time:
         sim.phase_time[k] = 0.0
@@ -96,9 +146,12 @@ def worker(cfg: dict) -> dict:
                                                        "type": st["type"]})
     phases["output_vtu_once"] = (time.perf_counter() - t2) * 1e3
     N = sim.ps.n
+    per_step = launches.per_step(n)
     return {**cfg, "particles": N, "fluid_particles": sim.num_fluid, "ms_per_step": wall / n * 1e3,
             "particle_steps_per_s": N * n / wall, "ppe_iterations": float(np.mean(its)),
             "ppe_residual": sim.last_ppe[1], "phases_ms": phases, "setup_s": t_setup,
+            "init_s": t_init, "first_step_s": t_first, "launches_per_step": sum(per_step.values()),
+            "launches": per_step, "profile": profile,
             "sim_time_at_end": sim.t, "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
 
 
@@ -150,30 +203,33 @@ def run_config(cfg: dict) -> dict:
     return {**cfg, "error": (out.stderr or out.stdout).strip().splitlines()[-1:]}
 
 
-HEADER = (f"{'N':>7} {'fluid':>6} {'scheme':>8} {'solver':>6} {'ms/step':>8} {'p-steps/s':>10} {'PPE it':>7} "
-          f"{'nbr':>6} {'expl':>6} {'asm':>6} {'solve':>7} {'proj':>6} {'MB':>6}")
+HEADER = (f"{'N':>7} {'fluid':>6} {'scheme':>8} {'solver':>6} {'prec':>4} {'ms/step':>8} {'p-steps/s':>10} {'PPE it':>7} "
+          f"{'nbr':>6} {'expl':>6} {'asm':>6} {'solve':>7} {'proj':>6} {'launch':>6} {'init s':>6} {'1st s':>6} {'MB':>6}")
 
 
 def format_row(r) -> str:
     if "error" in r:
         return f"{r.get('target', '?'):>7} {'':>6} {r['scheme']:>8} {r['solver']:>6} ERROR {r['error']}"
     p = r["phases_ms"]
-    return (f"{r['particles']:>7} {r['fluid_particles']:>6} {r['scheme']:>8} {r['solver']:>6} {r['ms_per_step']:>8.2f} "
+    return (f"{r['particles']:>7} {r['fluid_particles']:>6} {r['scheme']:>8} {r['solver']:>6} "
+            f"{r.get('precision', 'f64'):>4} {r['ms_per_step']:>8.2f} "
             f"{r['particle_steps_per_s']:>10.0f} {r['ppe_iterations']:>7.0f} {p['neighbours']:>6.2f} "
             f"{p['explicit']:>6.2f} {p['ppe_assembly']:>6.2f} {p['ppe_solve']:>7.2f} {p['projection']:>6.2f} "
-            f"{r['peak_rss_mb']:>6.0f}")
+            f"{r['launches_per_step']:>6.1f} {r['init_s']:>6.2f} {r['first_step_s']:>6.2f} {r['peak_rss_mb']:>6.0f}")
 
 
 def scaling_exponent(rows):
     """Least-squares slope of log(ms/step) against log(N) per (scheme, solver)."""
     import numpy as np
     out = {}
-    keys = {(r["scheme"], r["solver"]) for r in rows if "error" not in r}
+    def key(r):
+        return r["scheme"], r["solver"], r.get("precision", "f64")
+    keys = {key(r) for r in rows if "error" not in r}
     for k in sorted(keys):
-        pts = [(r["particles"], r["ms_per_step"]) for r in rows if "error" not in r and (r["scheme"], r["solver"]) == k]
+        pts = [(r["particles"], r["ms_per_step"]) for r in rows if "error" not in r and key(r) == k]
         if len(pts) >= 2:
             x, y = np.log([p[0] for p in pts]), np.log([p[1] for p in pts])
-            out[f"{k[0]}/{k[1]}"] = float(np.polyfit(x, y, 1)[0])
+            out["/".join(k)] = float(np.polyfit(x, y, 1)[0])
     return out
 
 
@@ -187,6 +243,11 @@ def main():
     ap.add_argument("--warmup", type=int, default=30)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--tolerance", type=float, default=1e-8)
+    ap.add_argument("--precisions", nargs="+", default=["f64"], help="f64 and/or f32 (each in its own process)")
+    ap.add_argument("--repeat", type=int, default=1, help="run each configuration this many times, interleaved")
+    ap.add_argument("--profile", action="store_true",
+                    help="also run the steps under Taichi's kernel profiler: tasks (parallel loops) per step by kernel")
+    ap.add_argument("--set", action="append", default=[], help="extra case override KEY=VALUE (repeatable)")
     ap.add_argument("--quick", action="store_true", help="sizes 5000 and 9000, pcg only")
     ap.add_argument("--max-direct", type=int, default=20000, help="skip the direct solver above this size")
     ap.add_argument("--dem", action="store_true", help="run the DEM benchmark instead")
@@ -233,15 +294,23 @@ def main():
             for solver in args.solvers:
                 if solver == "direct" and size > args.max_direct:
                     continue
-                cfg = {"target": size, "spacing": spacing, "scheme": scheme, "solver": solver,
-                       "steps": args.steps if solver == "pcg" else max(5, args.steps // 5),
-                       "warmup": args.warmup if solver == "pcg" else 5, "threads": args.threads,
-                       "tolerance": args.tolerance}
-                if not rows:
-                    print(HEADER, flush=True)
-                r = run_config(cfg)
-                rows.append(r)
-                print(format_row(r), flush=True)
+                for rep in range(args.repeat):
+                    for precision in args.precisions:   # interleaved: f64, f32, f64, f32, ...
+                        cfg = {"target": size, "spacing": spacing, "scheme": scheme, "solver": solver,
+                               "steps": args.steps if solver != "direct" else max(5, args.steps // 5),
+                               "warmup": args.warmup if solver != "direct" else 5, "threads": args.threads,
+                               "tolerance": args.tolerance, "precision": precision, "repeat": rep,
+                               "profile": args.profile, "set": args.set}
+                        if not rows:
+                            print(HEADER, flush=True)
+                        r = run_config(cfg)
+                        rows.append(r)
+                        print(format_row(r), flush=True)
+                        if args.profile and "error" not in r:
+                            print("   launches per step:", {k: round(v, 2) for k, v in r["launches"].items()})
+                            print("   tasks per step (profiler):",
+                                  {k: (round(v["tasks_per_step"], 1), round(v["ms_per_step"], 3))
+                                   for k, v in list(r["profile"].items())[:25]}, flush=True)
     exps = scaling_exponent(rows)
     print("cost per step ~ N^k:", {k: round(v, 2) for k, v in exps.items()})
     Path(args.json).parent.mkdir(parents=True, exist_ok=True)

@@ -9,6 +9,11 @@ k-th neighbour j. Rows outside the system hold p = 0.
   fixed summation order makes the result bit-reproducible. On GPUs each iteration is a few parallel
   kernels (``ti.static`` switch, compiled only there).
 * ``direct``: Taichi's sparse Cholesky (Eigen LLT) on a freshly built matrix; the reference solution.
+* ``amg``: CG preconditioned with one V(1,1)-cycle of smoothed-aggregation algebraic multigrid (pyamg,
+  Vanek, Mandel & Brezina 1996) on the host; the hierarchy is rebuilt every ``amg_rebuild_every`` steps and
+  used as a fixed SPD preconditioner in between. Optional extra ``amg`` (pyamg, scipy).
+* ``auto``: ``amg`` from ``AMG_MIN_PARTICLES`` particles up when pyamg is installed and the arch is the
+  CPU, else ``pcg`` (the threshold comes from tools/ppe_study.py, README "Performance").
 
 Convergence test: |b - A p| <= tolerance |b| (2-norms over the rows in the system).
 """
@@ -322,8 +327,143 @@ class DirectSolver:
         return self.iterations, self.residual
 
 
+def amg_available() -> bool:
+    try:
+        import pyamg  # noqa: F401
+        import scipy.sparse  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+# Smallest system (particles) where AMG-PCG beat MIC(0)-PCG per step in tools/ppe_study.py.
+AMG_MIN_PARTICLES = 10**9
+
+
+@ti.data_oriented
+class AMGSolver:
+    """CG with a smoothed-aggregation AMG preconditioner (pyamg) on the particle-indexed system (host numpy).
+
+    The system is n x n over all particles, with identity rows (b = 0, p = 0) outside the PPE, so its size
+    never changes and a hierarchy built on an earlier step stays a valid SPD preconditioner for a later
+    matrix (only less sharp as the particles move): it is rebuilt every ``rebuild_every`` steps.
+    Convergence test as ``pcg``: |b - A p| <= tolerance |b| (2-norms), warm start from the last pressure.
+    """
+
+    def __init__(self, fluid, tolerance: float, max_iterations: int, warm_start: bool = True,
+                 rebuild_every: int = 1):
+        import pyamg  # noqa: F401  (a missing extra is reported by the config check before we get here)
+        self.f = fluid
+        self.ps = fluid.ps
+        self.tolerance = float(tolerance)
+        self.max_iterations = int(max_iterations)
+        self.warm_start = warm_start
+        self.rebuild_every = max(1, int(rebuild_every))
+        self.calls = 0
+        self.builds = 0
+        self.levels = None
+        self.coarse = None
+        self.iterations = 0
+        self.residual = 0.0
+        self.setup_time = 0.0   # wall time in hierarchy builds [s] (benchmarks)
+        self.np_dtype = np.float64 if ti.lang.impl.get_runtime().default_fp == ti.f64 else np.float32
+        self.cols = np.arange(self.ps.max_neighbours)[None, :]
+
+    def matrix(self):
+        import scipy.sparse as sp
+        ins = self.f.in_system.to_numpy().astype(bool)
+        cnt = self.ps.neighbour_count.to_numpy()
+        coeff = self.f.coeff.to_numpy()
+        nb = self.ps.neighbours.to_numpy()
+        mask = (self.cols < cnt[:, None]) & (coeff != 0.0) & ins[:, None]
+        indptr = np.zeros(self.ps.n + 1, np.int64)
+        np.cumsum(mask.sum(1), out=indptr[1:])
+        off = sp.csr_matrix((-coeff[mask], nb[mask], indptr), shape=(self.ps.n, self.ps.n))
+        diag = np.where(ins, self.f.diag.to_numpy(), 1.0)
+        A = (off + sp.diags(diag)).tocsr()
+        b = np.where(ins, self.f.source.to_numpy(), 0.0)
+        return A, b, ins
+
+    def _vcycle(self, levels, lvl: int, b):
+        """One V(1,1)-cycle from a zero start (symmetric Gauss-Seidel smoothing: an SPD preconditioner)."""
+        if lvl == len(levels) - 1:
+            return self.coarse(levels[-1].A, b)
+        L = levels[lvl]
+        x = np.zeros_like(b)
+        L.presmoother(L.A, x, b)
+        x += L.P @ self._vcycle(levels, lvl + 1, L.R @ (b - L.A @ x))
+        L.postsmoother(L.A, x, b)
+        return x
+
+    def _build(self, A):
+        import time as _t
+        import pyamg
+        t0 = _t.perf_counter()
+        # 'local' prolongation-smoother weights: a row-sum bound instead of an Arnoldi estimate of
+        # rho(D^-1 A), whose dense vector work dominated the set-up (10x on a loaded 2-core machine)
+        ml = pyamg.smoothed_aggregation_solver(A, symmetry="symmetric", max_coarse=500,
+                                               smooth=("jacobi", {"weighting": "local"}))
+        self.levels = ml.levels
+        self.coarse = ml.coarse_solver
+        self.setup_time += _t.perf_counter() - t0
+        self.builds += 1
+
+    def solve(self) -> tuple[int, float]:
+        A, b, ins = self.matrix()
+        if self.levels is None or self.calls % self.rebuild_every == 0:
+            self._build(A)
+        self.calls += 1
+        dot = _dot
+        x = np.where(ins, self.ps.pressure.to_numpy(), 0.0) if self.warm_start else np.zeros_like(b)
+        bb = dot(b, b)
+        r = b - A @ x
+        rr = dot(r, r)
+        tol2 = self.tolerance ** 2 * bb
+        it = 0
+        if bb > 0.0 and rr > tol2:
+            z = self._vcycle(self.levels, 0, r)
+            p = z.copy()
+            rz = dot(r, z)
+            for it in range(1, self.max_iterations + 1):
+                Ap = A @ p
+                alpha = rz / dot(p, Ap)
+                x += alpha * p
+                r -= alpha * Ap
+                rr = dot(r, r)
+                if rr <= tol2:
+                    break
+                z = self._vcycle(self.levels, 0, r)
+                rz_new = dot(r, z)
+                p = z + (rz_new / rz) * p
+                rz = rz_new
+        x[~ins] = 0.0
+        self.ps.pressure.from_numpy(x.astype(self.np_dtype))
+        self.iterations = it
+        self.residual = float(np.sqrt(rr / bb)) if bb > 0 else 0.0
+        return self.iterations, self.residual
+
+
+def _dot(a, b) -> float:
+    """a . b without BLAS: a multithreaded BLAS dot on a busy machine cost ~10 ms per call (measured)."""
+    return float(np.add.reduce(a * b))
+
+
+def resolve_method(cfg, arch: str, num_particles: int) -> str:
+    """mps.pressure_solver.method with 'auto' resolved (see AMG_MIN_PARTICLES)."""
+    if cfg.method != "auto":
+        return cfg.method
+    if arch == "cpu" and num_particles >= AMG_MIN_PARTICLES and amg_available():
+        return "amg"
+    return "pcg"
+
+
 def make_pressure_solver(fluid, cfg, arch: str = "cpu"):
-    if cfg.method == "direct":
+    method = resolve_method(cfg, arch, fluid.ps.n)
+    if method == "amg":
+        if arch != "cpu":
+            raise ValueError("mps.pressure_solver.method: 'amg' runs on the CPU backend only; use 'pcg'")
+        return AMGSolver(fluid, cfg.tolerance, cfg.max_iterations, cfg.warm_start, cfg.amg_rebuild_every)
+    if method == "direct":
         if arch != "cpu":
             raise ValueError("mps.pressure_solver.method: 'direct' runs on the CPU backend only; use 'pcg'")
         return DirectSolver(fluid, cfg.tolerance)
