@@ -90,7 +90,7 @@ class PressureSolverConfig:
     max_iterations: int = _num(2000, ge=1)
     warm_start: bool = True
     preconditioner: Literal["mic", "jacobi"] = "mic"
-    amg_rebuild_every: int = _num(1, ge=1, doc="amg: steps between rebuilds of the multigrid hierarchy")
+    amg_rebuild_every: int = _num(5, ge=1, doc="amg: steps between rebuilds of the multigrid hierarchy")
 
 
 @dataclass(frozen=True)

@@ -147,12 +147,48 @@ def worker(cfg: dict) -> dict:
     phases["output_vtu_once"] = (time.perf_counter() - t2) * 1e3
     N = sim.ps.n
     per_step = launches.per_step(n)
+    amg = {}
+    if hasattr(sim.solver, "setup_time"):   # AMGSolver: hierarchy builds over all steps run
+        amg = {"amg_builds": sim.solver.builds, "amg_setup_ms_per_build": sim.solver.setup_time / max(sim.solver.builds, 1) * 1e3}
     return {**cfg, "particles": N, "fluid_particles": sim.num_fluid, "ms_per_step": wall / n * 1e3,
             "particle_steps_per_s": N * n / wall, "ppe_iterations": float(np.mean(its)),
             "ppe_residual": sim.last_ppe[1], "phases_ms": phases, "setup_s": t_setup,
             "init_s": t_init, "first_step_s": t_first, "launches_per_step": sum(per_step.values()),
-            "launches": per_step, "profile": profile,
+            "launches": per_step, "profile": profile, **amg,
             "sim_time_at_end": sim.t, "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
+
+
+def worker_precision(cfg: dict) -> dict:
+    """f64 against f32 in one process: rounds of (f64 block, f32 block), each block a fresh Simulation after
+    ti.init with that precision, ``warmup`` steps, then ``steps`` timed steps. The per-round ratio and the
+    minimum per precision are reported (the machine is shared; blocks alternate so both see the same load)."""
+    import taichi as ti
+
+    from taichi_mps.config import load_case
+    from taichi_mps.simulation import Simulation
+
+    out = {p: [] for p in cfg["precisions"]}
+    its = {p: [] for p in cfg["precisions"]}
+    for _ in range(cfg["rounds"]):
+        for prec in cfg["precisions"]:
+            case = load_case(ROOT / "cases" / "dam_break.yaml", [
+                f"domain.particle_spacing={cfg['spacing']}", f"backend.threads={cfg['threads']}",
+                f"backend.precision={prec}", f"mps.pressure_solver.tolerance={cfg['tolerance_' + prec]}"])
+            sim = Simulation(case)
+            for _ in range(cfg["warmup"]):
+                sim.step()
+            ti.sync()
+            t0 = time.perf_counter()
+            for _ in range(cfg["steps"]):
+                sim.step()
+                its[prec].append(sim.last_ppe[0])
+            ti.sync()
+            out[prec].append((time.perf_counter() - t0) / cfg["steps"] * 1e3)
+            del sim
+    a, b = cfg["precisions"][:2]
+    return {**cfg, "ms_per_step": out, "ms_per_step_min": {p: min(v) for p, v in out.items()},
+            "ppe_iterations": {p: sum(v) / len(v) for p, v in its.items()},
+            "ratio_per_round": [x / y for x, y in zip(out[a], out[b])]}
 
 
 def worker_coupled(cfg: dict) -> dict:
@@ -227,7 +263,7 @@ def scaling_exponent(rows):
     keys = {key(r) for r in rows if "error" not in r}
     for k in sorted(keys):
         pts = [(r["particles"], r["ms_per_step"]) for r in rows if "error" not in r and key(r) == k]
-        if len(pts) >= 2:
+        if len({p[0] for p in pts}) >= 2:
             x, y = np.log([p[0] for p in pts]), np.log([p[1] for p in pts])
             out["/".join(k)] = float(np.polyfit(x, y, 1)[0])
     return out
@@ -248,6 +284,9 @@ def main():
     ap.add_argument("--profile", action="store_true",
                     help="also run the steps under Taichi's kernel profiler: tasks (parallel loops) per step by kernel")
     ap.add_argument("--set", action="append", default=[], help="extra case override KEY=VALUE (repeatable)")
+    ap.add_argument("--precision-race", action="store_true",
+                    help="f64 against f32 in one process, --repeat rounds of alternating blocks")
+    ap.add_argument("--tolerance-f32", type=float, default=1e-6, help="PPE tolerance of the f32 blocks")
     ap.add_argument("--quick", action="store_true", help="sizes 5000 and 9000, pcg only")
     ap.add_argument("--max-direct", type=int, default=20000, help="skip the direct solver above this size")
     ap.add_argument("--dem", action="store_true", help="run the DEM benchmark instead")
@@ -256,7 +295,21 @@ def main():
     args = ap.parse_args()
     if args.worker:
         cfg = json.loads(args.worker)
-        print(json.dumps(worker_coupled(cfg) if "model" in cfg else worker(cfg)))
+        if "rounds" in cfg:
+            print(json.dumps(worker_precision(cfg)))
+        else:
+            print(json.dumps(worker_coupled(cfg) if "model" in cfg else worker(cfg)))
+        return
+    if args.precision_race:
+        for size in args.sizes:
+            cfg = {"spacing": spacing_for(size), "precisions": ["f64", "f32"], "rounds": args.repeat,
+                   "threads": args.threads, "steps": args.steps, "warmup": args.warmup,
+                   "tolerance_f64": args.tolerance, "tolerance_f32": args.tolerance_f32}
+            r = run_config(cfg)
+            print(json.dumps(r), flush=True)
+            out = Path(args.json).with_name(f"bench_precision_{size}.json")
+            out.parent.mkdir(parents=True, exist_ok=True)
+            out.write_text(json.dumps(r, indent=2))
         return
     if args.coupled:
         rows = []

@@ -257,6 +257,80 @@ def study(systems, amg: bool, tol=1e-8, full_variants=True):
     return summary
 
 
+def race(spacing: float, warmup: int, steps: int, repeats: int = 3, ages=(1, 5), scheme="cmps-hs"):
+    """Same process, same systems: the Taichi MIC(0)-PCG solve against taichi_mps' AMGSolver (set-up, solve
+    with this step's hierarchy, solve with the hierarchy of ``age`` steps earlier), each timed ``repeats``
+    times interleaved from the same warm start; the minimum of each is kept (the machine is shared)."""
+    from taichi_mps.config import load_case
+    from taichi_mps.fluid.ppe import AMGSolver
+    from taichi_mps.simulation import Simulation
+
+    case = load_case(ROOT / "cases" / "dam_break.yaml",
+                     [f"domain.particle_spacing={spacing}", f"mps.scheme={scheme}", "backend.threads=1"])
+    sim = Simulation(case)
+    for _ in range(warmup):
+        sim.step()
+    mic = sim.solver
+    orig = mic.solve
+    cfg = case.mps.pressure_solver
+    amg = AMGSolver(sim.fluid, cfg.tolerance, cfg.max_iterations, True)
+    ps = sim.ps
+    rows, past = [], []
+
+    def timed(fn):
+        t0 = time.perf_counter()
+        out = fn()
+        return time.perf_counter() - t0, out
+
+    def wrapped():
+        x0 = ps.pressure.to_numpy()
+        rec = {k: [] for k in ("mic", "transfer", "setup", "amg")}
+        with (amg.blas.limit(limits=1, user_api="blas") if amg.blas else _null()):
+            for _ in range(repeats):
+                ps.pressure.from_numpy(x0)
+                t, (it_mic, _r) = timed(orig)
+                rec["mic"].append(t)
+                t, (A, b, ins) = timed(amg.matrix)
+                rec["transfer"].append(t)
+                t, _ = timed(lambda: amg._build(A))
+                rec["setup"].append(t)
+                ps.pressure.from_numpy(x0)
+                amg.calls, amg.rebuild_every = 1, 10**9   # keep this hierarchy
+                t, (it_amg, _r) = timed(amg._solve)
+                rec["amg"].append(t)
+            here = (amg.levels, amg.coarse)
+            row = {k: min(v) * 1e3 for k, v in rec.items()}
+            row.update({"mic_iterations": it_mic, "amg_iterations": it_amg})
+            for age in ages:
+                if len(past) >= age:
+                    amg.levels, amg.coarse = past[-age]
+                    ps.pressure.from_numpy(x0)
+                    t, (it, _r) = timed(amg._solve)
+                    row[f"amg_reuse{age}"] = t * 1e3
+                    row[f"amg_reuse{age}_iterations"] = it
+            past.append(here)
+            del past[:-max(ages)]
+        ps.pressure.from_numpy(x0)
+        res = orig()   # the run goes on with the MIC(0)-PCG pressure
+        rows.append(row)
+        return res
+
+    mic.solve = wrapped
+    for _ in range(steps):
+        sim.step()
+    mic.solve = orig
+    keys = rows[-1].keys()
+    return sim, {k: float(np.mean([r[k] for r in rows if k in r])) for k in keys}
+
+
+class _null:
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *a):
+        return False
+
+
 def main():
     from bench import spacing_for
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -267,10 +341,28 @@ def main():
     ap.add_argument("--amg", action="store_true")
     ap.add_argument("--only-amg", action="store_true", help="skip the numpy MIC, kappa and tolerance variants "
                     "(large N: the numpy MIC sweeps are slow)")
+    ap.add_argument("--race", action="store_true", help="time MIC(0)-PCG against AMGSolver on the same "
+                    "systems in one process (set-up, solve, hierarchy reuse), --systems steps after --warmup")
     ap.add_argument("--json", default=str(ROOT / "out" / "ppe_study.json"))
     args = ap.parse_args()
     import taichi as ti  # noqa: F401
     allrows = {}
+    if args.race:
+        print(f"{'N':>7} {'rows':>7} {'MIC it':>6} {'MIC ms':>8} {'AMG it':>6} {'xfer ms':>8} {'setup ms':>8} "
+              f"{'AMG ms':>8} {'reuse1 it':>9} {'reuse1 ms':>9} {'reuse5 it':>9} {'reuse5 ms':>9}", flush=True)
+        for size in args.sizes:
+            sim, r = race(spacing_for(size), args.warmup, args.systems, scheme=args.scheme)
+            r["particles"], r["rows"] = sim.ps.n, int(sim.fluid.in_system.to_numpy().sum())
+            allrows[str(size)] = r
+            print(f"{r['particles']:>7} {r['rows']:>7} {r['mic_iterations']:>6.1f} {r['mic']:>8.1f} "
+                  f"{r['amg_iterations']:>6.1f} {r['transfer']:>8.1f} {r['setup']:>8.1f} {r['amg']:>8.1f} "
+                  f"{r.get('amg_reuse1_iterations', float('nan')):>9.1f} {r.get('amg_reuse1', float('nan')):>9.1f} "
+                  f"{r.get('amg_reuse5_iterations', float('nan')):>9.1f} {r.get('amg_reuse5', float('nan')):>9.1f}",
+                  flush=True)
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(json.dumps(allrows, indent=2))
+        print(f"wrote {args.json}")
+        return
     for size in args.sizes:
         spacing = spacing_for(size)
         sim, systems = capture(spacing, args.warmup, args.systems, args.scheme)

@@ -336,8 +336,11 @@ def amg_available() -> bool:
     return True
 
 
-# Smallest system (particles) where AMG-PCG beat MIC(0)-PCG per step in tools/ppe_study.py.
-AMG_MIN_PARTICLES = 10**9
+# Smallest system (particles) from which AMG-PCG beats MIC(0)-PCG per step (tools/ppe_study.py --race, 1 thread,
+# same systems in one process): AMG loses 2-3x up to 20k, breaks even near 40k (transfer + set-up + solve 1070
+# against 771 ms), wins at 73k (1663 against 2067 ms, 17 against 96 iterations) and more beyond, as its
+# iterations stay at ~17 while MIC(0)'s grow ~N^0.45.
+AMG_MIN_PARTICLES = 50_000
 
 
 @ti.data_oriented
@@ -353,6 +356,12 @@ class AMGSolver:
     def __init__(self, fluid, tolerance: float, max_iterations: int, warm_start: bool = True,
                  rebuild_every: int = 1):
         import pyamg  # noqa: F401  (a missing extra is reported by the config check before we get here)
+        import scipy.sparse  # noqa: F401  (loads scipy's BLAS before the controller below looks)
+        try:   # one BLAS thread inside the solve: multithreaded OpenBLAS on a busy 2-core machine made
+            from threadpoolctl import ThreadpoolController   # the coarse solve and set-up 10-100x slower
+            self.blas = ThreadpoolController()
+        except ImportError:
+            self.blas = None
         self.f = fluid
         self.ps = fluid.ps
         self.tolerance = float(tolerance)
@@ -385,7 +394,7 @@ class AMGSolver:
         return A, b, ins
 
     def _vcycle(self, levels, lvl: int, b):
-        """One V(1,1)-cycle from a zero start (symmetric Gauss-Seidel smoothing: an SPD preconditioner)."""
+        """One V(1,1)-cycle from a zero start (forward GS before, backward GS after: an SPD preconditioner)."""
         if lvl == len(levels) - 1:
             return self.coarse(levels[-1].A, b)
         L = levels[lvl]
@@ -401,14 +410,24 @@ class AMGSolver:
         t0 = _t.perf_counter()
         # 'local' prolongation-smoother weights: a row-sum bound instead of an Arnoldi estimate of
         # rho(D^-1 A), whose dense vector work dominated the set-up (10x on a loaded 2-core machine)
-        ml = pyamg.smoothed_aggregation_solver(A, symmetry="symmetric", max_coarse=500,
-                                               smooth=("jacobi", {"weighting": "local"}))
+        # one forward Gauss-Seidel sweep before and one backward after: the V-cycle stays symmetric (an SPD
+        # preconditioner) at half the cost of pyamg's default symmetric sweeps
+        ml = pyamg.smoothed_aggregation_solver(A, symmetry="symmetric", max_coarse=500, coarse_solver="splu",
+                                               smooth=("jacobi", {"weighting": "local"}),
+                                               presmoother=("gauss_seidel", {"sweep": "forward"}),
+                                               postsmoother=("gauss_seidel", {"sweep": "backward"}))
         self.levels = ml.levels
         self.coarse = ml.coarse_solver
         self.setup_time += _t.perf_counter() - t0
         self.builds += 1
 
     def solve(self) -> tuple[int, float]:
+        if self.blas is None:
+            return self._solve()
+        with self.blas.limit(limits=1, user_api="blas"):
+            return self._solve()
+
+    def _solve(self) -> tuple[int, float]:
         A, b, ins = self.matrix()
         if self.levels is None or self.calls % self.rebuild_every == 0:
             self._build(A)

@@ -1,0 +1,58 @@
+"""Pressure-solver options of issue 8 (CPU, f64): each gives the direct solver's pressure to its tolerance.
+
+Reference: Taichi's sparse Cholesky (``method: direct``) on the same still column as
+tests/test_mps.py::test_pcg_matches_direct_solver. The iterative solvers run to a relative residual of
+1e-10; for this matrix (condition number ~1e3-1e4 at 20 x 20 rows) that bounds the pressure error near
+1e-7 of its maximum, the tolerance used, as for the PCG test.
+"""
+import numpy as np
+import pytest
+
+from taichi_mps.backend import init_taichi
+from taichi_mps.config import ConfigError, case_from_dict
+
+
+def small_case(**mps):
+    return {"domain": {"tank": {"width": 0.1, "height": 0.12}, "particle_spacing": 0.005},
+            "fluid": {"blocks": [{"x": [0.0, 0.1], "y": [0.0, 0.1]}]}, "mps": mps, "time": {"end": 2.0}}
+
+
+def test_amg_pcg_matches_direct_solver():
+    """SA-AMG-PCG against sparse Cholesky on the same system, in a still column: step 1 with a fresh
+    hierarchy, step 2 with the hierarchy of step 1 reused (amg_rebuild_every: 2). After each step the
+    direct solver solves the system the step assembled; max |p - p_direct| < 1e-7 max |p_direct|."""
+    pytest.importorskip("pyamg")
+    from taichi_mps.fluid.ppe import DirectSolver
+    from taichi_mps.simulation import Simulation
+
+    init_taichi("cpu", "f64", 2)
+    sim = Simulation(case_from_dict(small_case(pressure_solver={"method": "amg", "tolerance": 1e-10,
+                                                                "amg_rebuild_every": 2})))
+    assert type(sim.solver).__name__ == "AMGSolver"
+    direct = DirectSolver(sim.fluid)
+    for step in (1, 2):
+        sim.step()
+        assert sim.solver.builds == 1   # built on step 1, reused on step 2
+        assert sim.last_ppe[1] <= 1e-10
+        assert 0 < sim.last_ppe[0] < 30   # multigrid: a few iterations (MIC(0)-PCG needs ~22 here)
+        p = sim.ps.pressure.to_numpy()
+        direct.solve()
+        ref = sim.ps.pressure.to_numpy()
+        assert np.abs(p - ref).max() < 1e-7 * np.abs(ref).max(), step
+        sim.ps.pressure.from_numpy(p)   # the run goes on from the AMG pressure
+
+
+def test_auto_picks_pcg_below_the_threshold():
+    """method: auto resolves by size and arch: a 600-particle column on the CPU gets MIC(0)-PCG."""
+    from taichi_mps.fluid.ppe import AMG_MIN_PARTICLES, resolve_method
+    case = case_from_dict(small_case(pressure_solver={"method": "auto"}))
+    assert resolve_method(case.mps.pressure_solver, "cpu", 600) == "pcg"
+    assert resolve_method(case.mps.pressure_solver, "cuda", 10 * AMG_MIN_PARTICLES) == "pcg"
+
+
+def test_amg_on_a_gpu_arch_is_refused_with_its_key():
+    data = small_case(pressure_solver={"method": "amg"})
+    data["backend"] = {"arch": "cuda"}
+    with pytest.raises(ConfigError) as exc:
+        case_from_dict(data)
+    assert "mps.pressure_solver.method" in str(exc.value) and "CPU" in str(exc.value)
