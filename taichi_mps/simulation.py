@@ -266,7 +266,7 @@ class Simulation:
         self.last_ppe = self.solver.solve()
         t0 = self._tick("ppe_solve", t0)
         tol = self.case.mps.pressure_solver.tolerance
-        if self.last_ppe[1] > tol * (1.0 + 1e-6) and self.case.mps.pressure_solver.method == "pcg":
+        if self.last_ppe[1] > tol * (1.0 + 1e-6) and self.case.mps.pressure_solver.method != "direct":
             self.unconverged += 1
             if self.unconverged in (1, 10, 100) or self.unconverged % 1000 == 0:
                 log.warning("PPE not converged at t = %.6g s: residual %.2e > tolerance %.1e after %d iterations "

@@ -7,6 +7,14 @@
     python tools/bench.py --dem                # DEM part (tools/bench_dem.py)
     python tools/bench.py --coupled            # Zhang dam break with cylinders: each coupling model and
                                                # the same water without cylinders, at l0 = 2.5 and 1.25 mm
+    python tools/bench.py --sizes 9000 --schemes cmps-hs --solvers pcg --profile   # + tasks per step by kernel
+    python tools/bench.py --sizes 80000 --solvers pcg amg --schemes cmps-hs        # AMG against MIC(0)-PCG
+    python tools/bench.py --precisions f64 f32 --tolerance 1e-6 --repeat 2         # separate processes
+    python tools/bench.py --precision-race --sizes 9000 --repeat 6 --tolerance 1e-6   # f64/f32 in one process
+
+Every row also gives kernel launches per step (by kernel in the JSON; Python field reads such as
+``field[None]`` go through Taichi's accessors and are not counted), ``init_s`` (building the Simulation) and
+``first_step_s`` (the first step: compiling or loading every kernel) apart from the stepping.
 
 Each configuration runs in its own process (clean peak memory, no JIT cache effects between runs):
 the dam break of cases/dam_break.yaml with the particle spacing chosen for the requested total number
