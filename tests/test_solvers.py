@@ -56,3 +56,12 @@ def test_amg_on_a_gpu_arch_is_refused_with_its_key():
     with pytest.raises(ConfigError) as exc:
         case_from_dict(data)
     assert "mps.pressure_solver.method" in str(exc.value) and "CPU" in str(exc.value)
+
+
+def test_amg_without_pyamg_is_refused_with_what_to_install(monkeypatch):
+    import importlib.util
+    real = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "pyamg" else real(name, *a))
+    with pytest.raises(ConfigError) as exc:
+        case_from_dict(small_case(pressure_solver={"method": "amg"}))
+    assert "mps.pressure_solver.method" in str(exc.value) and ".[amg]" in str(exc.value)
