@@ -45,7 +45,7 @@ def spacing_for(total: int) -> float:
     from taichi_mps.config import load_case
     from taichi_mps.simulation import build_fluid_particles
 
-    lo, hi = 0.0008, 0.02
+    lo, hi = 0.0003, 0.02   # up to ~500k particles
     for _ in range(40):
         mid = math.sqrt(lo * hi)
         case = load_case(ROOT / "cases" / "dam_break.yaml", [f"domain.particle_spacing={mid}"])

@@ -376,22 +376,50 @@ class AMGSolver:
         self.residual = 0.0
         self.setup_time = 0.0   # wall time in hierarchy builds [s] (benchmarks)
         self.np_dtype = np.float64 if ti.lang.impl.get_runtime().default_fp == ti.f64 else np.float32
-        self.cols = np.arange(self.ps.max_neighbours)[None, :]
+        n = self.ps.n
+        self.indptr = np.zeros(n + 1, np.int32)   # host CSR buffers, filled by _export every step
+        self.indices = np.zeros(n * (self.ps.max_neighbours + 1), np.int32)
+        self.data = np.zeros(n * (self.ps.max_neighbours + 1), self.np_dtype)
+        self.b = np.zeros(n, self.np_dtype)
+        self.x0 = np.zeros(n, self.np_dtype)
+        self.ins = np.zeros(n, np.int32)
+
+    @ti.kernel
+    def _export(self, indptr: ti.types.ndarray(), indices: ti.types.ndarray(), data: ti.types.ndarray(),
+                b: ti.types.ndarray(), x: ti.types.ndarray(), ins: ti.types.ndarray()):
+        """Write the system as CSR straight into host arrays (numpy memory on the CPU: no field copies);
+        one serial pass in particle order, the diagonal first in each row; identity rows outside."""
+        ti.loop_config(serialize=True)
+        for _ in range(1):
+            e = 0
+            for i in range(self.ps.n):
+                indptr[i] = e
+                indices[e] = i
+                data[e] = 1.0
+                b[i] = 0.0
+                x[i] = 0.0
+                ins[i] = self.f.in_system[i]
+                if self.f.in_system[i]:
+                    data[e] = self.f.diag[i]
+                    b[i] = self.f.source[i]
+                    x[i] = self.ps.pressure[i]
+                e += 1
+                if self.f.in_system[i]:
+                    for k in range(self.ps.neighbour_count[i]):
+                        c = self.f.coeff[i, k]
+                        if c != 0.0:
+                            indices[e] = self.ps.neighbours[i, k]
+                            data[e] = -c
+                            e += 1
+            indptr[self.ps.n] = e
 
     def matrix(self):
         import scipy.sparse as sp
-        ins = self.f.in_system.to_numpy().astype(bool)
-        cnt = self.ps.neighbour_count.to_numpy()
-        coeff = self.f.coeff.to_numpy()
-        nb = self.ps.neighbours.to_numpy()
-        mask = (self.cols < cnt[:, None]) & (coeff != 0.0) & ins[:, None]
-        indptr = np.zeros(self.ps.n + 1, np.int64)
-        np.cumsum(mask.sum(1), out=indptr[1:])
-        off = sp.csr_matrix((-coeff[mask], nb[mask], indptr), shape=(self.ps.n, self.ps.n))
-        diag = np.where(ins, self.f.diag.to_numpy(), 1.0)
-        A = (off + sp.diags(diag)).tocsr()
-        b = np.where(ins, self.f.source.to_numpy(), 0.0)
-        return A, b, ins
+        n = self.ps.n
+        self._export(self.indptr, self.indices, self.data, self.b, self.x0, self.ins)
+        nnz = int(self.indptr[n])
+        A = sp.csr_matrix((self.data[:nnz], self.indices[:nnz], self.indptr), shape=(n, n), copy=False)
+        return A, self.b.copy(), self.ins.astype(bool)
 
     def _vcycle(self, levels, lvl: int, b):
         """One V(1,1)-cycle from a zero start (forward GS before, backward GS after: an SPD preconditioner)."""
@@ -408,6 +436,8 @@ class AMGSolver:
         import time as _t
         import pyamg
         t0 = _t.perf_counter()
+        A = A.copy()   # the hierarchy keeps its matrix; the host buffers are rewritten every step
+        A.sort_indices()
         # 'local' prolongation-smoother weights: a row-sum bound instead of an Arnoldi estimate of
         # rho(D^-1 A), whose dense vector work dominated the set-up (10x on a loaded 2-core machine)
         # one forward Gauss-Seidel sweep before and one backward after: the V-cycle stays symmetric (an SPD
@@ -433,7 +463,7 @@ class AMGSolver:
             self._build(A)
         self.calls += 1
         dot = _dot
-        x = np.where(ins, self.ps.pressure.to_numpy(), 0.0) if self.warm_start else np.zeros_like(b)
+        x = self.x0.copy() if self.warm_start else np.zeros_like(b)
         bb = dot(b, b)
         r = b - A @ x
         rr = dot(r, r)
