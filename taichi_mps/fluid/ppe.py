@@ -337,9 +337,9 @@ def amg_available() -> bool:
 
 
 # Smallest system (particles) from which AMG-PCG beats MIC(0)-PCG per step (tools/ppe_study.py --race, 1 thread,
-# same systems in one process): AMG loses 2-3x up to 20k, breaks even near 40k (transfer + set-up + solve 1070
-# against 771 ms), wins at 73k (1663 against 2067 ms, 17 against 96 iterations) and more beyond, as its
-# iterations stay at ~17 while MIC(0)'s grow ~N^0.45.
+# same systems in one process, hierarchy rebuilt every 5 steps): AMG loses 2-3x up to 9k and 1.8x at 20k, is
+# even at 40k (291 against 276 ms), wins 1.9x at 80k and 3.2x at 150k, its iterations staying at ~17 while
+# MIC(0)'s grow ~N^0.45 (README, "Performance").
 AMG_MIN_PARTICLES = 50_000
 
 
