@@ -391,7 +391,7 @@ def _check_case(case: CaseConfig, errors: list[str]):
     m = case.mps
     if m.pressure_solver.method == "amg":
         import importlib.util
-        amg_available = lambda: all(importlib.util.find_spec(m) for m in ("pyamg", "scipy"))  # noqa: E731
+        amg_available = lambda: all(importlib.util.find_spec(mod) for mod in ("pyamg", "scipy"))  # noqa: E731
         if case.backend.arch != "cpu":
             errors.append(f"mps.pressure_solver.method: 'amg' runs on the CPU backend only (backend.arch is "
                           f"{case.backend.arch}); use 'pcg'")
