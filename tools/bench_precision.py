@@ -1,0 +1,79 @@
+#!/usr/bin/env python3
+"""Accuracy cost of f32 (issue 8): the still column of taichi_mps.validation.still_column in f64 and f32.
+
+    python tools/bench_precision.py                  # f64 to 1e-8, f64 to 1e-6, f32 to 1e-6 (~1 min)
+    python tools/bench_precision.py --T 3 --widths 0.08 0.1
+
+Column H = 0.1 m, l0 = 5 mm, CMPS-HS, floor row sampled every step over [1 s, T]: the time mean of
+p / (rho g (H - y)) (hydrostatic error = mean - 1), its spatial scatter along the floor (pressure noise) and the
+spurious kinetic energy [J/m]. f32 cannot converge the PPE to 1e-8, so it runs to 1e-6, next to f64 at 1e-6
+(the precision alone) and f64 at 1e-8 (the default). Prints a table and writes JSON (--json).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+os.environ.setdefault("TI_SKIP_VERSION_CHECK", "ON")
+
+
+def column(precision: str, tolerance: float, width: float, T: float, threads: int) -> dict:
+    from taichi_mps.config import case_from_dict
+    from taichi_mps.geometry import FLUID
+    from taichi_mps.simulation import Simulation
+
+    H, l0 = 0.1, 0.005
+    sim = Simulation(case_from_dict({
+        "backend": {"precision": precision, "threads": threads},
+        "domain": {"tank": {"width": width, "height": 0.12}, "particle_spacing": l0},
+        "fluid": {"blocks": [{"x": [0.0, width], "y": [0.0, H]}]},
+        "mps": {"pressure_solver": {"tolerance": tolerance}}, "time": {"end": T}}))
+    rho_g = sim.case.fluid.density * math.hypot(*sim.case.gravity)
+    ratios, noise, kinetic, its = [], [], [], []
+    while sim.t < T - 1e-12:
+        sim.step(T)
+        its.append(sim.last_ppe[0])
+        if sim.t > 1.0:
+            pos = sim.ps.pos.to_numpy().astype(np.float64)
+            p = sim.ps.pressure.to_numpy().astype(np.float64)
+            bottom = (sim.ps.type.to_numpy() == FLUID) & (pos[:, 1] < l0)
+            r = p[bottom] / (rho_g * (H - pos[bottom, 1]))
+            ratios.append(r.mean())
+            noise.append(r.std())
+            kinetic.append(sim.fluid_diagnostics()["kinetic_energy"])
+    return {"precision": precision, "tolerance": tolerance, "width": width, "T": T,
+            "hydrostatic_error": float(np.mean(ratios)) - 1.0, "noise": float(np.mean(noise)),
+            "kinetic": float(np.mean(kinetic)), "ppe_iterations": float(np.mean(its)),
+            "unconverged_steps": sim.unconverged}
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--widths", type=float, nargs="+", default=[0.1])
+    ap.add_argument("--T", type=float, default=2.0)
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--json", default=str(ROOT / "out" / "bench_precision.json"))
+    args = ap.parse_args()
+    rows = []
+    print(f"{'prec':>4} {'tol':>6} {'width':>6} {'p/p_hyd - 1':>11} {'noise':>7} {'kinetic':>9} {'PPE it':>6} {'unconv':>6}")
+    for w in args.widths:
+        for prec, tol in (("f64", 1e-8), ("f64", 1e-6), ("f32", 1e-6)):
+            r = column(prec, tol, w, args.T, args.threads)
+            rows.append(r)
+            print(f"{prec:>4} {tol:>6.0e} {w:>6.3f} {r['hydrostatic_error']:>11.4f} {r['noise']:>7.4f} "
+                  f"{r['kinetic']:>9.2e} {r['ppe_iterations']:>6.1f} {r['unconverged_steps']:>6}", flush=True)
+    Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.json).write_text(json.dumps(rows, indent=2))
+    print(f"wrote {args.json}")
+
+
+if __name__ == "__main__":
+    main()
