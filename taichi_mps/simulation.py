@@ -130,7 +130,7 @@ class Simulation:
     def _build_fluid(self):
         from .fluid.mps import MPSFluid
         from .fluid.particles import ParticleSystem
-        from .fluid.ppe import make_pressure_solver
+        from .fluid.ppe import make_pressure_solver, resolve_method
 
         case = self.case
         d = case.domain
@@ -153,6 +153,7 @@ class Simulation:
                               wall_source=m.wall_source, gradient=self._gradient(), source=m.source,
                               collision=m.collision, variable_density=self._variable_density())
         self.solver = make_pressure_solver(self.fluid, m.pressure_solver, case.backend.arch)
+        self.ppe_method = resolve_method(m.pressure_solver, case.backend.arch, self.fluid.ps.n)
         if case.backend.arch != "cpu":
             from .backend import BackendError
             self.ps.build_neighbour_list()
@@ -203,7 +204,8 @@ class Simulation:
         if self.fluid is not None:
             m = self.case.mps
             parts.append(f"{self.num_fluid} fluid, {self.num_wall} wall, {self.num_dummy} dummy particles "
-                         f"(l0 = {self.l0:g} m, {m.scheme}, {m.pressure_solver.method})")
+                         f"(l0 = {self.l0:g} m, {m.scheme}, PPE {self.ppe_method}"
+                         + (" from 'auto'" if m.pressure_solver.method == "auto" else "") + ")")
         if self.dem is not None:
             parts.append(f"{self.dem.num_bodies} cylinders (DEM sub-step {self.dem.dt_dem:.3g} s)")
         if self.coupling is not None:
