@@ -290,7 +290,10 @@ class Runner:
                             sim.t, path, path)
             code = 130
         except (SimulationDiverged, NeighbourOverflow) as exc:
-            log.error("%s", exc)
+            if isinstance(exc, NeighbourOverflow):
+                log.error("diverged at t = %.6g s: %s; %s", sim.t, exc, sim.limit_hint())
+            else:
+                log.error("%s", exc)
             if self.last_checkpoint is not None:
                 log.error("the last good state is %s (t = %.6g s); output after it is from the diverging run",
                           self.last_checkpoint[0], self.last_checkpoint[1])

@@ -29,8 +29,11 @@ from .limits import VISCOUS_DT_FACTOR
 log = logging.getLogger("taichi_mps")
 
 
+MAX_SPEED = 1.0e3   # [m/s] a liquid particle or a body faster than this: the run diverged
+
+
 class SimulationDiverged(RuntimeError):
-    pass
+    """The run blew up; the message says when, the figure, and the key of the limit to reduce."""
 
 
 def build_fluid_particles(case: CaseConfig, solid: np.ndarray | None = None
@@ -215,10 +218,15 @@ class Simulation:
         Explicit viscosity adds dt <= VISCOUS_DT_FACTOR l0^2 / nu (taichi_mps.limits)."""
         tc = self.case.time
         dt = tc.dt_max
+        self.dt_limit = "time.dt_max"
         if self.fluid is not None:
-            dt = min(dt, tc.courant * self.l0 / max(self.max_speed, self.reference_speed), self.viscous_dt)
-        if self.fluid is None and self.dem is not None:
-            dt = min(dt, self.dem.stable_dt())
+            dt_c = tc.courant * self.l0 / max(self.max_speed, self.reference_speed)
+            if dt_c < dt:
+                dt, self.dt_limit = dt_c, "time.courant"
+            if self.viscous_dt < dt:
+                dt, self.dt_limit = self.viscous_dt, "viscous"
+        if self.fluid is None and self.dem is not None and self.dem.stable_dt() < dt:
+            dt, self.dt_limit = self.dem.stable_dt(), "dem"
         if t_limit is not None:
             remaining = t_limit - self.t
             if remaining <= dt * (1.0 + 1e-9):
@@ -226,9 +234,45 @@ class Simulation:
             elif remaining < 2.0 * dt:
                 dt = 0.5 * remaining
         if not dt >= tc.dt_min and (t_limit is None or t_limit - self.t > tc.dt_min):
-            raise SimulationDiverged(f"time step {dt:.3g} s fell below time.dt_min = {tc.dt_min:g} s at t = {self.t:.6g} s "
-                                     f"(max speed {self.max_speed:.3g} m/s): the run is unstable")
+            raise SimulationDiverged(f"diverged at t = {self.t:.6g} s: the time step {dt:.3g} s fell below time.dt_min = "
+                                     f"{tc.dt_min:g} s (max speed {self.max_speed:.3g} m/s); {self.limit_hint()}")
         return dt
+
+    def limit_hint(self, dt: float | None = None) -> str:
+        """What set the step that diverged, with its key and value: the limit to reduce."""
+        tc = self.case.time
+        dt = self.dt if dt is None else dt
+        lim = getattr(self, "dt_limit", "time.dt_max")
+        if lim == "time.courant":
+            return (f"the step dt = {dt:.3g} s is set by the Courant limit dt = time.courant l0 / max(|u|, u_ref): "
+                    f"reduce time.courant (now {tc.courant})")
+        if lim == "viscous":
+            return (f"the step dt = {dt:.3g} s is set by the viscous limit {VISCOUS_DT_FACTOR} l0^2/nu "
+                    f"(fluid.kinematic_viscosity = {self.case.fluid.kinematic_viscosity:g} m^2/s): reduce "
+                    f"domain.particle_spacing or the viscosity")
+        if lim == "dem":
+            return self.dem_hint(dt)
+        return (f"the step dt = {dt:.3g} s is set by time.dt_max (below the Courant limit): reduce time.dt_max "
+                f"(now {tc.dt_max}) or time.courant (now {tc.courant})")
+
+    def dem_hint(self, dt: float) -> str:
+        """The DEM key that sets (or should set) the sub-step, for a body that blew up."""
+        s = self.case.solids
+        n = self.dem.substeps_for(dt)
+        h = dt / n
+        k = f"solids.contact.normal_stiffness = {s.contact.normal_stiffness:g} N/m"
+        if h > self.dem.dt_dem * (1.0 + 1e-9):
+            return (f"the DEM sub-step dt / solids.substeps = {h:.3g} s (solids.substeps = {s.substeps}) is above "
+                    f"t_coll / solids.collision_resolution = {self.dem.dt_dem:.3g} s set by {k}: set solids.substeps: "
+                    f"auto (now {s.substeps}) or lower solids.contact.normal_stiffness")
+        if self.fluid is not None:
+            ratio = s.density / self.case.fluid.density
+            light = (f"; solids.density / fluid.density = {ratio:.3g}: the explicit exchange is least stable for light "
+                     "bodies" if ratio < 1.0 else "")
+            return (f"the liquid-body exchange is explicit once per step dt = {dt:.3g} s (DEM sub-step {h:.3g} s, "
+                    f"{k}{light}): reduce time.courant (now {self.case.time.courant})")
+        return (f"the DEM sub-step {h:.3g} s = t_coll / solids.collision_resolution ({k}): raise "
+                f"solids.collision_resolution (now {s.collision_resolution:g})")
 
     def _tick(self, phase, t0):
         if self.timing:
@@ -277,8 +321,9 @@ class Simulation:
         t0 = self._tick("projection", t0)
         if self.coupling is not None:
             self._coupling_hook(self.coupling.body_forces, dt, t0)
-        if not math.isfinite(self.max_speed) or self.max_speed > 1e3:
-            raise SimulationDiverged(f"fluid speed {self.max_speed:.3g} m/s at t = {self.t:.6g} s: the run blew up")
+        if not math.isfinite(self.max_speed) or self.max_speed > MAX_SPEED:
+            raise SimulationDiverged(f"diverged at t = {self.t:.6g} s: fluid speed {self.max_speed:.3g} m/s (above "
+                                     f"{MAX_SPEED:g} m/s, the run blew up); {self.limit_hint(dt)}")
 
     def _coupling_hook(self, hook, dt: float, t0: float) -> float:
         """Run one coupling hook, adding its wall time to coupling_wall (and to the 'coupling' phase)."""
@@ -300,6 +345,7 @@ class Simulation:
         if self.dem is not None:
             t0 = _time.perf_counter() if self.timing else 0.0
             self.dem.advance(self.t, dt)
+            self._check_bodies(dt)
             t0 = self._tick("dem", t0)
             if self.coupling is not None:
                 self._coupling_hook(self.coupling.after_dem, dt, t0)
@@ -308,6 +354,26 @@ class Simulation:
         self.steps += 1
         self.step_wall += _time.perf_counter() - s0
         return dt
+
+    def _check_bodies(self, dt: float):
+        """A body faster than MAX_SPEED, not finite, with its centre through a side wall or the floor
+        (x outside [0, W], y < 0: the walls are infinitely high, so only a blow-up gets it there) or thrown
+        above 3 x the top (the tank's or the highest body's at start) stops the run."""
+        if not self.dem.n:
+            return
+        vel, pos = self.dem.vel.to_numpy(), self.dem.pos.to_numpy()
+        if not hasattr(self, "_body_top"):
+            self._body_top = 3.0 * max(self.case.domain.tank.height, float(pos[:, 1].max()))
+        vmax = float(np.sqrt((vel * vel).sum(1).max()))
+        W = self.case.domain.tank.width
+        out = np.nonzero(~((pos[:, 0] >= 0.0) & (pos[:, 0] <= W) & (pos[:, 1] >= 0.0)
+                           & (pos[:, 1] <= self._body_top)))[0]
+        if math.isfinite(vmax) and vmax <= MAX_SPEED and not len(out):
+            return
+        what = (f"cylinder {out[0]} at ({pos[out[0], 0]:.3g}, {pos[out[0], 1]:.3g}) m left the tank (through a wall "
+                f"or the floor, or above {self._body_top:.3g} m)" if len(out)
+                else f"cylinder speed {vmax:.3g} m/s (above {MAX_SPEED:g} m/s)")
+        raise SimulationDiverged(f"diverged at t = {self.t + dt:.6g} s: {what}: the bodies blew up; {self.dem_hint(dt)}")
 
     def advance_to(self, t_end: float):
         while self.t < t_end - 1e-12:

@@ -22,6 +22,7 @@ class CouplingModel:
         # a field, not a kernel return type: a ti.types annotation is fixed when this module is imported,
         # which may be before ti.init chose f64 (measured: the sum came back in f32, 9e-9 relative)
         self.momentum_sum = ti.Vector.field(2, float, ())
+        self.energy_sum = ti.Vector.field(2, float, ())     # liquid kinetic, potential [J/m]
 
     @ti.func
     def set_body_load(self, b, F, T):
@@ -50,6 +51,27 @@ class CouplingModel:
     def liquid_momentum(self) -> np.ndarray:
         self._liquid_momentum()
         return self.momentum_sum.to_numpy().astype(float)
+
+    @ti.kernel
+    def _liquid_energy(self):
+        """[sum rho_l V share_i |u_i|^2 / 2, sum rho_l V share_i |g| y_i] over liquid particles (serial)."""
+        out = ti.Vector.zero(float, 2)
+        m = self.fluid.rho * self.cell_volume
+        g = self.fluid.gravity.norm()
+        ti.loop_config(serialize=True)
+        for i in range(self.ps.n):
+            if self.ps.type[i] == FLUID:
+                w = m * self.liquid_share(i)
+                out += ti.Vector([0.5 * w * self.ps.vel[i].norm_sqr(), w * g * self.ps.pos[i][1]])
+        self.energy_sum[None] = out
+
+    def liquid_energy(self) -> tuple[float, float]:
+        """Kinetic and gravity energy (above y = 0) [J/m] of the liquid outside the bodies: as liquid_momentum,
+        each particle weighted by its liquid share (overlap models: 1 - phi), so the body's volume is not
+        counted twice."""
+        self._liquid_energy()
+        k, p = self.energy_sum.to_numpy().astype(float)
+        return float(k), float(p)
 
     def particle_fields(self) -> dict:
         return {}

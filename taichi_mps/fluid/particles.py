@@ -179,7 +179,7 @@ class ParticleSystem:
         if self.overflow[None]:
             raise NeighbourOverflow(
                 f"a particle has more than {self.max_neighbours} neighbours within {self.search_radius:.3g} m: "
-                "the particles are clustering (the solution is blowing up); reduce time.courant or time.dt_max")
+                "the particles are clustering (the solution is blowing up)")
 
     def verify_neighbour_list(self, sample: int = 256, seed: int = 0) -> int:
         """Brute-force check of the neighbour counts of ``sample`` particles; returns how many differ.
