@@ -47,7 +47,7 @@ def point(scene, config, axis, value, **params):
 
 def points(quick: bool) -> list[dict]:
     P = []
-    courants = (0.2, 1.0) if quick else (0.05, 0.1, 0.2, 0.3, 0.5, 0.7, 0.9, 1.0)
+    courants = (0.05, 0.5, 1.0) if quick else (0.05, 0.1, 0.2, 0.3, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0)
     for s in SCHEMES:
         for c in courants:
             P.append(point("splash", s, "courant", c, scheme=s, courant=c))
@@ -76,7 +76,7 @@ def points(quick: bool) -> list[dict]:
                 P.append(point("sink", cfg, "D/l0", n, D_over_l0=float(n), **kw))
             for r in (0.1, 0.3, 1.0, 2.7, 10.0):
                 P.append(point("sink", cfg, "density_ratio", r, density_ratio=r, **kw))
-            for c in (0.05, 0.1, 0.2, 0.5, 0.7, 1.0):
+            for c in (0.05, 0.1, 0.2, 0.5, 0.7, 0.9, 1.0):
                 P.append(point("sink", cfg, "courant", c, courant=c, **kw))
             P.append(point("dam", cfg, "start", "touching", **kw))
             P.append(point("dam", cfg, "substeps (k_n 1e7)", 1, substeps=1, normal_stiffness=1e7, t_end=0.05, **kw))
@@ -223,9 +223,10 @@ def plot(rows, path: Path):
     for k in range(len(gs), nrow * ncol):
         axes[k // ncol][k % ncol].axis("off")
     handles = [plt.Rectangle((0, 0), 1, 1, color=c) for c in colour.values()]
-    fig.legend(handles, list(colour), loc="upper center", ncol=5, fontsize=9)
-    fig.suptitle("stability map: green stable; orange an invariant failed (named); red diverged", y=0.995, fontsize=10)
-    fig.tight_layout(rect=(0, 0, 1, 0.97))
+    fig.suptitle("stability map: green stable; orange an invariant failed (named); red diverged (the run stopped)",
+                 y=0.998, fontsize=10)
+    fig.legend(handles, list(colour), loc="upper center", ncol=5, fontsize=9, bbox_to_anchor=(0.5, 0.985))
+    fig.tight_layout(rect=(0, 0, 1, 0.95))
     tmp = path.with_suffix(".tmp.png")
     fig.savefig(tmp, dpi=90)
     plt.close(fig)
