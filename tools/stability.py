@@ -3,7 +3,7 @@ taichi_mps/invariants.py, as a table (CSV + markdown) and a PNG map.
 
     python tools/stability.py --quick                 # ~30 points, a few minutes -> out/stability_quick/
     python tools/stability.py -o out/stability        # the full map (~140 points)
-    python tools/stability.py --quick --only sink     # points whose label contains 'sink'
+    python tools/stability.py --only 'splash/courant'  # points whose label matches a regular expression
 
 Each point runs in its own process (``--point JSON``, Taichi starts inside it), so a blow-up, a crash or
 a hang (``--timeout``) of one point is recorded and the map goes on. Scenes (``stability_case`` in
@@ -37,10 +37,11 @@ ROOT = Path(__file__).resolve().parents[1]
 MODELS = ("two_fluid", "overlap_single", "overlap_mixed")
 SCHEMES = ("cmps-hs", "standard")
 INVARIANTS = ("finite", "in_domain", "overlap", "compression", "energy")
-SHORT = {"finite": "NaN", "in_domain": "outside", "overlap": "overlap", "compression": "n/n0", "energy": "energy"}
+SHORT = {"finite": "NaN/Inf", "in_domain": "outside", "overlap": "overlap", "compression": "n/n0", "energy": "energy"}
 
 
 def point(scene, config, axis, value, **params):
+    value = f"{value:g}" if isinstance(value, float) else value
     label = f"{scene}/{axis}={value}/{config}"
     return {"label": label, "scene": scene, "config": config, "axis": axis, "value": value, "params": params}
 
@@ -118,19 +119,19 @@ def failed_text(rec: dict) -> str:
         if c is None or c["ok"]:
             continue
         v = c["value"]
-        fig = {"finite": f"{v:g} non-finite", "in_domain": f"{v:g} outside",
-               "overlap": f"{100 * v:.3g} % of D", "compression": f"|n/n0-1| {100 * v:.3g} %",
-               "energy": f"{100 * v:+.3g} % of E0"}[name]
+        fig = {"finite": f"NaN/Inf: {v:g}", "in_domain": f"outside: {v:g}",
+               "overlap": f"overlap {100 * v:.3g} % D", "compression": f"n/n0 off by {100 * v:.3g} %",
+               "energy": f"energy {100 * v:+.3g} % E0"}[name]
         t = c.get("first_failure_t")
-        out.append(f"{SHORT[name]} {fig}" + (f" (t={t:.3g} s)" if t is not None else ""))
+        out.append(fig + (f" (t={t:.3g} s)" if t is not None else ""))
     return "; ".join(out)
 
 
 def cell_text(row: dict) -> str:
     if row["status"] == "stable":
         return "ok"
-    if row["status"] == "diverged":
-        return f"diverged t={float(row['t']):.3g} s" + (f"; {row['failed']}" if row["failed"] else "")
+    if row["status"] == "diverged":   # the failed invariants are in the CSV; the message names the limit
+        return f"**diverged** at t={float(row['t']):.3g} s"
     if row["status"] == "unstable":
         return row["failed"]
     return row["status"]
@@ -255,7 +256,8 @@ def main(argv=None) -> int:
     ap.add_argument("--threads", type=int, default=1, help="Taichi CPU threads per point (default 1)")
     ap.add_argument("--jobs", type=int, default=1, help="points run at once (default 1)")
     ap.add_argument("--timeout", type=float, default=600.0, help="per point [s] (default 600)")
-    ap.add_argument("--only", default=None, help="run the points whose label contains this text")
+    ap.add_argument("--only", default=None, help="run the points whose label (scene/axis=value/config) matches "
+                    "this regular expression")
     ap.add_argument("--point", help=argparse.SUPPRESS)
     a = ap.parse_args(argv)
     if a.threads < 1 or a.jobs < 1 or a.timeout <= 0:
@@ -264,7 +266,12 @@ def main(argv=None) -> int:
         rec = run_point_here(json.loads(a.point), a.threads)
         print("RESULT " + json.dumps(rec), flush=True)
         return 0
-    specs = [p for p in points(a.quick) if a.only is None or a.only in p["label"]]
+    import re
+    try:
+        only = re.compile(a.only) if a.only else None
+    except re.error as exc:
+        ap.error(f"--only: {exc}")
+    specs = [p for p in points(a.quick) if only is None or only.search(p["label"])]
     if not specs:
         ap.error(f"no point matches --only {a.only!r}")
     out = Path(a.out) if a.out else ROOT / "out" / ("stability_quick" if a.quick else "stability")
