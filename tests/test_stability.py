@@ -138,7 +138,7 @@ def test_coupled_heavy_disk_at_coarse_resolution():
 
 
 def test_coupled_light_disk_at_fine_resolution_one_step_band():
-    """two_fluid, standard MPS, D/l0 = 20 (4.8k particles), density ratio 0.1, the first 5 ms (~13 steps: the
+    """two_fluid, standard MPS, D/l0 = 20 (4.8k particles), density ratio 0.1, the first 5 ms (~39 steps: the
     added-mass blow-up of an unstable light disk grows by ~3x per step, overlap_single/cmps-hs in the map)."""
     case, _ = stability_case("sink", model="two_fluid", scheme="standard", D_over_l0=20.0, density_ratio=0.1,
                              t_end=0.005)
