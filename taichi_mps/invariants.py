@@ -17,7 +17,7 @@ are dissipative, so E may only fall; 1 % of E0 leaves room for the start-up tran
 uncompressed lattice; its elastic energy is not counted) while any real energy injection (a blow-up, a
 spring stepped too coarsely) exceeds it within a few steps. With a coupling model each liquid particle
 counts with its liquid share (overlap models: 1 - phi, as in the momentum), so the body's volume is counted
-once, as the body (counting it twice made a rising light disk look like an energy source: +8 % of E0).
+once, as the body (counting it twice made a rising light disk look like an energy source: +8-10 % of E0).
 """
 import math
 from dataclasses import dataclass
