@@ -172,3 +172,26 @@ def test_past_the_stable_courant_number_the_run_stops_naming_time_courant(tmp_pa
     assert proc.returncode == 1, proc.stderr
     assert "diverged at t = " in proc.stderr and "reduce time.courant (now 1.0)" in proc.stderr, proc.stderr
     assert "Traceback" not in proc.stderr
+
+
+def test_the_map_tool_records_a_point_that_does_not_finish(tmp_path):
+    """tools/stability.py: a point cut off by --timeout is a 'timeout' row; the map is still written (exit 0)."""
+    import csv
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from helpers import ENV
+
+    tool = Path(__file__).resolve().parents[1] / "tools" / "stability.py"
+    proc = subprocess.run([sys.executable, str(tool), "--quick", "--only", "impact/speed=5", "--timeout", "0.5",
+                           "-o", str(tmp_path)], env=ENV, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    rows = list(csv.DictReader(open(tmp_path / "stability.csv")))
+    assert [(r["label"], r["status"]) for r in rows] == [("impact/speed=5/DEM", "timeout")]
+    assert "no result within 0.5 s" in rows[0]["message"]
+    assert "| 5 | timeout |" in (tmp_path / "stability.md").read_text()
+    assert (tmp_path / "stability.png").stat().st_size > 1000
+    bad = subprocess.run([sys.executable, str(tool), "--only", "no such point", "-o", str(tmp_path / "x")],
+                         env=ENV, capture_output=True, text=True, timeout=60)
+    assert bad.returncode == 2 and "no point matches" in bad.stderr and not (tmp_path / "x").exists()
