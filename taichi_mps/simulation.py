@@ -81,6 +81,7 @@ class Simulation:
         self.last_ppe = (0, 0.0)
         self.unconverged = 0   # PCG solves that hit max_iterations
         self.ps = None
+        self.probes = None    # taichi_mps.fluid.probes.Probes when the case has probes
         self.fluid = None
         self.solver = None
         self.dem = None
@@ -167,6 +168,11 @@ class Simulation:
             from .coupling import make_coupling
             self.coupling = make_coupling(self.coupling_model, self.fluid, self.dem, self.coupling_config,
                                           case.solids.density, int((types == FLUID).sum()), body_of)
+        if case.probes:
+            from .fluid.probes import Probes
+            faces = [(0, 0.0, 1.0), (0, round(d.tank.width / l0) * l0, -1.0), (1, 0.0, 1.0)]   # lattice faces
+            self.probes = Probes(self.ps, case.probes, radius=m.radius_gradient, density=case.fluid.density,
+                                 gravity=case.gravity, faces=faces)
         self.num_fluid = int((types == FLUID).sum())
         self.num_solid = int((types == SOLID).sum())
         self.num_wall = int((types == WALL).sum())
@@ -215,7 +221,14 @@ class Simulation:
         u_ref = sqrt(2 g H) (``time.reference_speed``) is the speed a free surface can reach falling from
         the top of the fluid; without this floor CMPS-HS is unstable once dt exceeds ~0.3 l0 / (1 m/s)
         while the flow is still slow (measured: dam break with l0 = a/40 blows up at dt = 1e-3 s).
-        Explicit viscosity adds dt <= VISCOUS_DT_FACTOR l0^2 / nu (taichi_mps.limits)."""
+        Explicit viscosity adds dt <= VISCOUS_DT_FACTOR l0^2 / nu (taichi_mps.limits).
+
+        Landing on ``t_limit`` (the next output time): the remaining time is cut into n = ceil(remaining / dt)
+        equal steps, so no step is much shorter than its neighbours. The pressure's 1/dt and 1/dt^2 source
+        terms amplify the velocity-divergence noise in a short step: with the old rule (the last one or two
+        steps shortened) the still column (cases/hydrostatic.yaml, l0 = 5 mm, t in [1, 2] s) read a floor
+        pressure of 1.54 rho g (H - y) at the output times (CMPS-HS; 1.28 standard) and a step-to-step std of
+        0.36 (0.30); with equal steps 0.93 (1.03) and 0.23 (0.13)."""
         tc = self.case.time
         dt = tc.dt_max
         self.dt_limit = "time.dt_max"
@@ -227,12 +240,9 @@ class Simulation:
                 dt, self.dt_limit = self.viscous_dt, "viscous"
         if self.fluid is None and self.dem is not None and self.dem.stable_dt() < dt:
             dt, self.dt_limit = self.dem.stable_dt(), "dem"
-        if t_limit is not None:
+        if t_limit is not None:   # n equal steps to t_limit, none longer than dt (see the docstring)
             remaining = t_limit - self.t
-            if remaining <= dt * (1.0 + 1e-9):
-                dt = remaining
-            elif remaining < 2.0 * dt:
-                dt = 0.5 * remaining
+            dt = remaining / max(1, math.ceil(remaining / dt * (1.0 - 1e-9)))
         if not dt >= tc.dt_min and (t_limit is None or t_limit - self.t > tc.dt_min):
             raise SimulationDiverged(f"diverged at t = {self.t:.6g} s: the time step {dt:.3g} s fell below time.dt_min = "
                                      f"{tc.dt_min:g} s (max speed {self.max_speed:.3g} m/s); {self.limit_hint()}")
