@@ -253,6 +253,8 @@ class Simulation:
         tc = self.case.time
         dt = self.dt if dt is None else dt
         lim = getattr(self, "dt_limit", "time.dt_max")
+        if self.dem is not None and self.fluid is not None and self._dem_substep_too_long(dt):
+            return self.dem_hint(max(dt, self._slow_flow_dt()))   # the DEM blew up first and took the liquid along
         if lim == "time.courant":
             return (f"the step dt = {dt:.3g} s is set by the Courant limit dt = time.courant l0 / max(|u|, u_ref): "
                     f"reduce time.courant (now {tc.courant})")
@@ -265,9 +267,23 @@ class Simulation:
         return (f"the step dt = {dt:.3g} s is set by time.dt_max (below the Courant limit): reduce time.dt_max "
                 f"(now {tc.dt_max}) or time.courant (now {tc.courant})")
 
+    def _slow_flow_dt(self) -> float:
+        """The step of the slow flow, before a blow-up shortens it: min(dt_max, courant l0 / u_ref, viscous)."""
+        tc = self.case.time
+        return min(tc.dt_max, tc.courant * self.l0 / self.reference_speed, self.viscous_dt)
+
+    def _dem_substep_too_long(self, dt: float) -> bool:
+        """A fixed solids.substeps gives sub-steps above t_coll / solids.collision_resolution (at this dt or at the
+        slow-flow step: a blow-up shortens dt after the fact)."""
+        if not isinstance(self.case.solids.substeps, int):
+            return False
+        return max(dt, self._slow_flow_dt()) / self.dem.substeps_for(dt) > self.dem.dt_dem * (1.0 + 1e-9)
+
     def dem_hint(self, dt: float) -> str:
         """The DEM key that sets (or should set) the sub-step, for a body that blew up."""
         s = self.case.solids
+        if self.fluid is not None and self._dem_substep_too_long(dt):
+            dt = max(dt, self._slow_flow_dt())
         n = self.dem.substeps_for(dt)
         h = dt / n
         k = f"solids.contact.normal_stiffness = {s.contact.normal_stiffness:g} N/m"
