@@ -30,6 +30,8 @@ log = logging.getLogger("taichi_mps")
 
 
 MAX_SPEED = 1.0e3   # [m/s] a liquid particle or a body faster than this: the run diverged
+MAX_SPEED_FACTOR = 50.0   # a liquid particle faster than this x the reference speed (free fall from the top) too
+LOST_BURST, LOST_BURST_SHARE = 10, 0.01   # more fluid particles than both lost in one step: the run diverged
 
 
 class SimulationDiverged(RuntimeError):
@@ -349,7 +351,19 @@ class Simulation:
             self._coupling_hook(self.coupling.body_forces, dt, t0)
         if not math.isfinite(self.max_speed) or self.max_speed > MAX_SPEED:
             raise SimulationDiverged(f"diverged at t = {self.t:.6g} s: fluid speed {self.max_speed:.3g} m/s (above "
-                                     f"{MAX_SPEED:g} m/s, the run blew up); {self.limit_hint(dt)}")
+                                     f"{MAX_SPEED:g} m/s or not a number: the run blew up); {self.limit_hint(dt)}")
+        u_ref = self.reference_speed
+        if u_ref > 0.0 and self.max_speed > MAX_SPEED_FACTOR * u_ref:
+            raise SimulationDiverged(f"diverged at t = {self.t:.6g} s: fluid speed {self.max_speed:.3g} m/s, "
+                                     f"{self.max_speed / u_ref:.0f} x the reference speed {u_ref:.3g} m/s (sqrt(2 g H) or "
+                                     f"time.reference_speed; limit {MAX_SPEED_FACTOR:g} x: the run blew up); "
+                                     f"{self.limit_hint(dt)}")
+        lost = int(self.ps.lost[None])
+        burst = lost - getattr(self, "_lost_before", 0)
+        self._lost_before = lost
+        if burst > max(LOST_BURST, LOST_BURST_SHARE * self.num_fluid):
+            raise SimulationDiverged(f"diverged at t = {self.t:.6g} s: {burst} fluid particles left the domain in one "
+                                     f"step (splashes leave one by one; a burst is a blow-up); {self.limit_hint(dt)}")
 
     def _coupling_hook(self, hook, dt: float, t0: float) -> float:
         """Run one coupling hook, adding its wall time to coupling_wall (and to the 'coupling' phase)."""
@@ -448,6 +462,7 @@ class Simulation:
         self.t = float(s["t"]); self.steps = int(s["steps"]); self.dt = float(s["dt"])
         if self.fluid is not None:
             self.ps.load_state({k[6:]: v for k, v in s.items() if k.startswith("fluid/")})
+            self._lost_before = int(self.ps.lost[None])
             self.max_speed = float(s["fluid/max_speed"])
         if self.dem is not None:
             self.dem.load_state({k[4:]: v for k, v in s.items() if k.startswith("dem/")})

@@ -333,7 +333,10 @@ class MPSFluid:
         for i in range(self.ps.n):
             if self.moves_freely(i):
                 self.ps.pos[i] += dt * (self.ps.vel[i] - self.vel_star[i])
-                ti.atomic_max(self.max_speed_sq[None], self.ps.vel[i].norm_sqr())
+                v2 = self.ps.vel[i].norm_sqr()
+                if ti.math.isnan(v2):   # atomic_max would skip a NaN: count it as infinitely fast
+                    v2 = ti.math.inf
+                ti.atomic_max(self.max_speed_sq[None], v2)
 
     @ti.kernel
     def diagnostics(self, floor_band: float) -> ti.types.vector(8, float):
