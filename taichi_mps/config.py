@@ -103,7 +103,8 @@ class CollisionConfig:
 @dataclass(frozen=True)
 class MPSConfig:
     scheme: Literal["cmps-hs", "standard"] = "cmps-hs"
-    gradient: Literal["auto", "cmps", "standard"] = "auto"   # auto: cmps for cmps-hs, standard otherwise
+    gradient: Literal["auto", "cmps", "standard", "consistent"] = "auto"   # auto: cmps for cmps-hs, standard
+    #                                 otherwise; consistent: C_i sum (p_j - p_i) r w / r^2 (GC, not antisymmetric)
     source: Literal["auto", "hs", "standard"] = "auto"       # auto: hs for cmps-hs, standard otherwise
     radius_gradient: float = _num(2.1, gt=1.0, lt=5.0, doc="re for n and gradient, in units of l0")
     radius_laplacian: float = _num(3.1, gt=1.0, lt=5.0, doc="re for the Laplacian, in units of l0")
@@ -112,6 +113,15 @@ class MPSConfig:
     density_correction: float = _num(0.01, ge=0.0, le=1.0,
                                      doc="cmps-hs: weight of the (n*-n0)/n0 term added to the HS source")
     wall_source: bool = False
+    # Pressure-operator cures (issue 11); each off by default and compiled only when on (README table).
+    hs_kappa: bool = False          # hs source: divide the HS rate by its lattice factor kappa (1.417 at re = 2.1)
+    source_correction: Literal["fixed", "ecs"] = "fixed"   # hs source: fixed density_correction term or the
+    #                                 error-compensating source (ECS, Khayyer & Gotoh 2011)
+    gradient_correction: bool = False   # corrective matrix on the gradient (GC, Khayyer & Gotoh 2011)
+    wall_pressure: Literal["ppe", "extrapolate"] = "ppe"   # extrapolate: wall rows take p from the fluid with
+    #                                 dp/dn = rho g.n (Adami, Hu & Adams 2012, MPS form), a Dirichlet value in the PPE
+    surface_detection: Literal["density", "count", "asymmetry"] = "density"   # n* < beta n0 alone, or also a
+    #                                 neighbour-count (Lee et al. 2011) or asymmetry (Khayyer, Gotoh & Shao 2009) test
     pressure_solver: PressureSolverConfig = _sub(PressureSolverConfig)
     collision: CollisionConfig = _sub(CollisionConfig)
 

@@ -151,7 +151,10 @@ class Simulation:
                               radius_laplacian=m.radius_laplacian, surface_threshold=m.surface_threshold,
                               relaxation=m.relaxation, density_correction=m.density_correction,
                               wall_source=m.wall_source, gradient=self._gradient(), source=m.source,
-                              collision=m.collision, variable_density=self._variable_density())
+                              collision=m.collision, variable_density=self._variable_density(),
+                              hs_kappa=m.hs_kappa, source_correction=m.source_correction,
+                              gradient_correction=m.gradient_correction, wall_pressure=m.wall_pressure,
+                              surface_detection=m.surface_detection)
         self.solver = make_pressure_solver(self.fluid, m.pressure_solver, case.backend.arch)
         self.ppe_method = resolve_method(m.pressure_solver, case.backend.arch, self.fluid.ps.n)
         if case.backend.arch != "cpu":

@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from .config import case_from_dict
-from .geometry import FLUID
+from .geometry import FLUID, WALL
 
 
 MARTIN_MOYCE = "martin_moyce_1952_a2.25in.csv"
@@ -78,7 +78,12 @@ def surge_front(a: float, n: int, T_samples, mps: dict | None = None, threads: i
 def still_column(mps: dict | None = None, width: float = 0.1, T: float = 3.0, t_settle: float = 1.0) -> dict:
     """Still column H = 0.1 m, l0 = 5 mm (20 rows), sampled every step over [t_settle, T] (every step: the
     HS pressure alternates from step to step). Returns the floor row's pressure against rho g (H - y)
-    (time mean of the ratio, mean spatial scatter) and the mean kinetic energy [J/m]."""
+    (``mean``: time mean of the ratio; ``noise``: mean spatial scatter of the ratio along the floor), the
+    mean kinetic energy [J/m], ``step_std``: the time standard deviation of each floor particle's pressure
+    over the steps, averaged over the floor particles, in units of rho g H, and ``row_bias``: the time-mean
+    pressure of the floor fluid row and the two wall rows below it (x inside the tank) against the
+    hydrostatic line rho g (h - y) through the column's own surface h (mean over lattice columns of the
+    top particle's y + l0/2), minus 1."""
     from .simulation import Simulation
 
     H, l0 = 0.1, 0.005
@@ -86,18 +91,36 @@ def still_column(mps: dict | None = None, width: float = 0.1, T: float = 3.0, t_
                                      "fluid": {"blocks": [{"x": [0.0, width], "y": [0.0, H]}]},
                                      "mps": dict(mps or {}), "time": {"end": T}}))
     rho_g = sim.case.fluid.density * math.hypot(*sim.case.gravity)
-    ratios, noise, kinetic = [], [], []
+    types = sim.ps.type.to_numpy()
+    ratios, noise, kinetic, floor_p = [], [], [], []
+    rows = {"fluid_floor": (FLUID, 0.0, l0), "wall_1": (WALL, -l0, 0.0), "wall_2": (WALL, -2 * l0, -l0)}
+    row_p = {k: [] for k in rows}
+    row_h = {k: [] for k in rows}
+    floor_ids = None
     while sim.t < T - 1e-12:
         sim.step(T)
         if sim.t > t_settle:
             pos = sim.ps.pos.to_numpy()
             p = sim.ps.pressure.to_numpy()
-            bottom = (sim.ps.type.to_numpy() == FLUID) & (pos[:, 1] < l0)
+            bottom = (types == FLUID) & (pos[:, 1] < l0)
             r = p[bottom] / (rho_g * (H - pos[bottom, 1]))
             ratios.append(r.mean())
             noise.append(r.std())
             kinetic.append(sim.fluid_diagnostics()["kinetic_energy"])
-    return {"mean": float(np.mean(ratios)), "noise": float(np.mean(noise)), "kinetic": float(np.mean(kinetic))}
+            if floor_ids is None:
+                floor_ids = np.flatnonzero(bottom)
+            floor_p.append(p[floor_ids] / (rho_g * H))
+            fl = pos[types == FLUID]
+            cols = np.round(fl[:, 0] / l0 - 0.5).astype(int)
+            h = float(np.mean([fl[cols == c, 1].max() for c in np.unique(cols)]) + 0.5 * l0)
+            inside = (pos[:, 0] > 0.0) & (pos[:, 0] < width)
+            for k, (tp, y0, y1) in rows.items():
+                sel = inside & (types == tp) & (pos[:, 1] >= y0) & (pos[:, 1] < y1)
+                row_p[k].append(p[sel].mean())
+                row_h[k].append(rho_g * np.mean(h - pos[sel, 1]))
+    return {"mean": float(np.mean(ratios)), "noise": float(np.mean(noise)), "kinetic": float(np.mean(kinetic)),
+            "step_std": float(np.mean(np.std(np.array(floor_p), axis=0))),
+            "row_bias": {k: float(np.mean(row_p[k]) / np.mean(row_h[k]) - 1.0) for k in rows}}
 
 
 def rms_rel(Z, Zref) -> float:

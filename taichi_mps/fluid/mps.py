@@ -37,6 +37,9 @@ import taichi as ti
 from ..geometry import DUMMY, FLUID, GHOST, SOLID, WALL, lattice_constants
 from .particles import ParticleSystem
 
+COUNT_FRACTION = 0.85        # surface_detection 'count': sparse below this share of the lattice's neighbours
+ASYMMETRY_FRACTION = 0.25    # surface_detection 'asymmetry': surface above this share of a flat surface's |a|
+
 
 @ti.func
 def weight(r, re):
@@ -47,12 +50,46 @@ def weight(r, re):
     return w
 
 
+def _lattice_offsets(radius: float, d: int):
+    m = int(np.ceil(radius))
+    axes = [np.arange(-m, m + 1)] * d
+    offs = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, d).astype(float)
+    r = np.linalg.norm(offs, axis=1)
+    keep = (r > 0) & (r < radius)
+    return offs[keep], r[keep]
+
+
+def hs_lattice_factor(radius: float, d: int = 2) -> float:
+    """kappa = sum_j (re/r_j) / (d n0) on the full lattice: the HS rate -sum (re/r^3) r.u_ij equals
+    kappa n0 div(u) for a linear field there (1.4175 at re = 2.1 l0, d = 2), not n0 div(u)."""
+    _, r = _lattice_offsets(radius, d)
+    n0 = np.sum(radius / r - 1.0)
+    return float(np.sum(radius / r) / (d * n0))
+
+
+def lattice_count(radius: float, d: int = 2) -> int:
+    """Neighbours within ``radius`` (units of l0) on the full lattice (28 at 3.1 l0, d = 2)."""
+    return int(len(_lattice_offsets(radius, d)[1]))
+
+
+def flat_surface_asymmetry(radius: float, d: int = 2) -> float:
+    """|sum_j (r_ij/r) w_ij| / n0 at re = ``radius`` for the top row of a half lattice (a flat free
+    surface): the reference of the asymmetry surface test."""
+    offs, r = _lattice_offsets(radius, d)
+    w = radius / r - 1.0
+    n0 = w.sum()
+    below = offs[:, -1] <= 0
+    return float(abs(np.sum((offs[below, -1] / r[below]) * w[below])) / n0)
+
+
 @ti.data_oriented
 class MPSFluid:
     def __init__(self, ps: ParticleSystem, *, density: float, viscosity: float, gravity, scheme: str,
                  radius_gradient: float, radius_laplacian: float, surface_threshold: float,
                  relaxation: float, density_correction: float, wall_source: bool = False, collision=None,
-                 gradient: str = "auto", source: str = "auto", variable_density: bool = False):
+                 gradient: str = "auto", source: str = "auto", variable_density: bool = False,
+                 hs_kappa: bool = False, source_correction: str = "fixed", gradient_correction: bool = False,
+                 wall_pressure: str = "ppe", surface_detection: str = "density"):
         self.ps = ps
         d = ps.dim
         l0 = ps.l0
@@ -62,6 +99,7 @@ class MPSFluid:
         self.gravity = ti.Vector(list(map(float, gravity)))
         self.cmps_hs = scheme == "cmps-hs"
         self.cmps_gradient = (gradient == "cmps") if gradient != "auto" else self.cmps_hs
+        self.consistent_gradient = gradient == "consistent"   # C_i (d/n0) sum (p_j - p_i) r w / r^2
         self.hs_source = (source == "hs") if source != "auto" else self.cmps_hs
         self.re_n = radius_gradient * l0
         self.re_lap = radius_laplacian * l0
@@ -72,6 +110,15 @@ class MPSFluid:
         self.relaxation = float(relaxation)
         self.density_correction = float(density_correction)
         self.wall_source = bool(wall_source)
+        # issue-11 cures (README "Pressure operators"): each a ti.static switch, nothing compiled when off
+        self.kappa = hs_lattice_factor(radius_gradient, d)
+        self.hs_scale = 1.0 / self.kappa if hs_kappa else 1.0
+        self.ecs = source_correction == "ecs"
+        self.gradient_correction = bool(gradient_correction) or self.consistent_gradient
+        self.wall_extrapolate = wall_pressure == "extrapolate"
+        self.surface_detection = surface_detection
+        self.count0 = lattice_count(radius_laplacian, d)          # neighbours within re_lap on the lattice
+        self.asym_flat = flat_surface_asymmetry(radius_laplacian, d)   # |a| of a flat free-surface row
         self.collision = collision is not None and collision.enabled
         self.collision_distance = (collision.distance if self.collision else 0.5) * l0
         self.collision_restitution = collision.restitution if self.collision else 0.2
@@ -206,13 +253,96 @@ class MPSFluid:
         return self.grad_coeff * g
 
     @ti.func
+    def gradient_consistent(self, i, phi: ti.template()):
+        """(d/n0) sum_j (phi_j - phi_i) r_ij w_ij / |r_ij|^2 (phi clipped >= 0); with the corrective matrix
+        (always on for this gradient) exact for linear fields on any arrangement, but not antisymmetric."""
+        g = ti.Vector.zero(float, self.dim)
+        pi = ti.max(phi[i], 0.0)
+        for k in range(self.ps.neighbour_count[i]):
+            j = self.ps.neighbours[i, k]
+            if self.in_pressure_field(j):
+                rij = self.ps.pos[j] - self.ps.pos[i]
+                r2 = rij.norm_sqr()
+                w = weight(ti.sqrt(r2), self.re_n)
+                if w > 0.0:
+                    g += (ti.max(phi[j], 0.0) - pi) * rij * (w / r2)
+        return self.grad_coeff * g
+
+    @ti.func
+    def correction_matrix(self, i):
+        """GC (Khayyer & Gotoh 2011): C_i = [(d/n0) sum_j w_ij r_ij r_ij^T / |r_ij|^2]^-1 over the gradient's
+        neighbours, the identity on the full lattice; a near-singular sum (free surface, det < 0.25 of the
+        lattice's 1) keeps the identity."""
+        m = ti.Matrix.zero(float, self.dim, self.dim)
+        for k in range(self.ps.neighbour_count[i]):
+            j = self.ps.neighbours[i, k]
+            if self.in_pressure_field(j):
+                rij = self.ps.pos[j] - self.ps.pos[i]
+                r2 = rij.norm_sqr()
+                w = weight(ti.sqrt(r2), self.re_n)
+                if w > 0.0:
+                    m += rij.outer_product(rij) * (w / r2)
+        m *= self.grad_coeff
+        c = ti.Matrix.identity(float, self.dim)
+        if m.determinant() > 0.25:
+            c = m.inverse()
+        return c
+
+    @ti.func
     def pressure_gradient(self, i, phi: ti.template(), phi_hat: ti.template()):
         g = ti.Vector.zero(float, self.dim)
         if ti.static(self.cmps_gradient):
             g = self.gradient_cmps(i, phi, phi_hat)
+        elif ti.static(self.consistent_gradient):
+            g = self.gradient_consistent(i, phi)
         else:
             g = self.gradient_standard(i, phi, phi_hat)
+        if ti.static(self.gradient_correction):
+            g = self.correction_matrix(i) @ g
         return g
+
+    @ti.func
+    def sparse_neighbourhood(self, i):
+        """Second surface test for a particle with n* < beta n0 (``surface_detection``): 'count' (Lee et al.
+        2011): fewer than COUNT_FRACTION of the lattice's neighbours within re_lap; 'asymmetry' (Khayyer,
+        Gotoh & Shao 2009): |sum_j (r_ij/r) w_ij| / n0 (re_lap) above ASYMMETRY_FRACTION of a flat surface's."""
+        sparse = 1
+        if ti.static(self.surface_detection == "count"):
+            c = 0
+            for k in range(self.ps.neighbour_count[i]):
+                j = self.ps.neighbours[i, k]
+                if (self.ps.pos[j] - self.ps.pos[i]).norm() < self.re_lap:
+                    c += 1
+            sparse = c < COUNT_FRACTION * self.count0
+        elif ti.static(self.surface_detection == "asymmetry"):
+            a = ti.Vector.zero(float, self.dim)
+            for k in range(self.ps.neighbour_count[i]):
+                j = self.ps.neighbours[i, k]
+                rij = self.ps.pos[j] - self.ps.pos[i]
+                r = rij.norm()
+                w = weight(r, self.re_lap)
+                if w > 0.0:
+                    a += rij * (w / r)
+            sparse = a.norm() > ASYMMETRY_FRACTION * self.asym_flat * self.n0_lap
+        return sparse
+
+    @ti.func
+    def extrapolated_wall_pressure(self, i):
+        """Adami, Hu & Adams (2012) in MPS form: p_w = sum_f w_wf (p_f + rho_f g.(r_w - r_f)) / sum_f w_wf over
+        the free-moving neighbours f within re_lap (dp/dn = rho g.n; walls do not accelerate); 0 without one."""
+        num = 0.0
+        den = 0.0
+        for k in range(self.ps.neighbour_count[i]):
+            j = self.ps.neighbours[i, k]
+            if self.moves_freely(j):
+                rjw = self.ps.pos[i] - self.ps.pos[j]
+                w = weight(rjw.norm(), self.re_lap)
+                num += w * (self.ps.pressure[j] + self.density_of(j) * self.gravity.dot(rjw))
+                den += w
+        p = 0.0
+        if den > 0.0:
+            p = num / den
+        return p
 
     # ------------------------------------------------------------------------------------------
     # The step
@@ -271,9 +401,11 @@ class MPSFluid:
             b = 0.0
             inside = 0
             surface = 0
-            if self.in_pressure_field(i):
+            if ti.static(self.wall_extrapolate) and t == WALL:
+                n_star = self.number_density_at(i)   # Dirichlet row: p from the fluid (correct)
+            elif self.in_pressure_field(i):
                 n_star = self.number_density_at(i)
-                if n_star < self.beta * self.n0:
+                if n_star < self.beta * self.n0 and self.sparse_neighbourhood(i):
                     surface = 1
                 else:
                     inside = 1
@@ -282,9 +414,15 @@ class MPSFluid:
                         # lap p = -(rho/(n0 dt)) Dn/Dt - c (rho/dt^2)(n*-n0)/n0   ->  b = -lap p
                         rate = 0.0
                         if ti.static(self.wall_source) or t != WALL:
-                            rate = self.number_density_rate(i, self.vel_star)
-                        b = self.rho / (self.n0 * dt) * rate \
-                            + self.density_correction * self.rho / (dt * dt) * compress
+                            rate = self.hs_scale * self.number_density_rate(i, self.vel_star)
+                        if ti.static(self.ecs):
+                            # ECS (Khayyer & Gotoh 2011): |(n-n0)/n0| (rho/(n0 dt)) Dn/Dt
+                            #   + |(dt/n0) Dn/Dt| (rho/dt^2)(n-n0)/n0, at n*, u* (the paper: time level k)
+                            b = self.rho / (self.n0 * dt) * rate * (1.0 + ti.abs(compress)) \
+                                + ti.abs(dt * rate / self.n0) * self.rho / (dt * dt) * compress
+                        else:
+                            b = self.rho / (self.n0 * dt) * rate \
+                                + self.density_correction * self.rho / (dt * dt) * compress
                     else:
                         b = self.relaxation * self.rho / (dt * dt) * compress
             elif t == DUMMY:
@@ -297,6 +435,7 @@ class MPSFluid:
             diag = 1.0
             if self.in_system[i]:
                 diag = 0.0
+                known = 0.0   # Dirichlet wall values moved to the right-hand side
                 for k in range(self.ps.neighbour_count[i]):
                     j = self.ps.neighbours[i, k]
                     c = 0.0
@@ -305,8 +444,13 @@ class MPSFluid:
                             * self.pair_mobility(i, j)
                         diag += c
                         if not self.in_system[j]:
+                            if ti.static(self.wall_extrapolate):
+                                if self.ps.type[j] == WALL:
+                                    known += c * self.ps.pressure[j]   # last extrapolated wall pressure
                             c = 0.0   # Dirichlet neighbour: p_j = 0 moves nothing to the right-hand side
                     self.coeff[i, k] = c
+                if ti.static(self.wall_extrapolate):
+                    self.source[i] += known
             self.diag[i] = diag
 
     @ti.func
@@ -320,7 +464,12 @@ class MPSFluid:
     @ti.kernel
     def correct(self, dt: float):
         """u = u* - (dt/rho_i) grad(p) (CMPS or standard gradient), r = r* + dt (u - u*)."""
-        if ti.static(not self.cmps_gradient):   # phat is the standard gradient's stabiliser only
+        if ti.static(self.wall_extrapolate):   # wall/dummy pressure from the fresh fluid pressure
+            for i in range(self.ps.n):   # reads fluid rows only, writes wall/dummy rows: one pass
+                t = self.ps.type[i]
+                if t == WALL or t == DUMMY:
+                    self.ps.pressure[i] = self.extrapolated_wall_pressure(i)
+        if ti.static(not self.cmps_gradient and not self.consistent_gradient):   # phat: standard gradient only
             for i in range(self.ps.n):
                 self.p_hat[i] = self.local_minimum(i, self.ps.pressure)
         self.max_speed_sq[None] = 0.0

@@ -1,0 +1,151 @@
+"""Measurements of the four pressure-operator causes of issue 11, each on a small particle set.
+
+* ``projection_residual``: one projection of a smooth compressive field on a lattice block; the HS rate left
+  after it, as a share of the rate before (0 for a consistent source/Laplacian/gradient; 1 - kappa = -0.417
+  with the paper's HS source).
+* ``gradient_error``: RMS error of the pressure gradient of a hydrostatic field on a jittered lattice, in
+  units of rho g (the CMPS pair sum carries 2 p_i sum r w / r^2 off the lattice).
+* ``surface_misflags``: free-surface particles (p = 0) of a running simulation whose neighbourhood is full
+  and symmetric.
+
+The wall-row bias against hydrostatic is measured by ``validation.still_column`` (``row_bias``).
+Used by ``tests/test_pressure_operators.py`` and the README table (``tools/bench_pressure.py``).
+"""
+import math
+
+import numpy as np
+import taichi as ti
+
+from .geometry import FLUID, GHOST
+
+RHO, G = 1000.0, 9.81
+
+
+def lattice_block(nx: int, ny: int, l0: float = 0.01, jitter: float = 0.0, seed: int = 0, mps: dict | None = None,
+                  stretch: float = 1.0):
+    """A free nx x ny lattice block of fluid particles (no walls), its MPSFluid and neighbour list.
+    ``jitter``: uniform positional noise in [-jitter, jitter] l0 on each coordinate; ``stretch``: lattice
+    pitch in units of l0. ``mps``: MPSFluid options."""
+    from .fluid.mps import MPSFluid
+    from .fluid.particles import ParticleSystem
+
+    ii, jj = np.meshgrid(np.arange(nx), np.arange(ny), indexing="ij")
+    pos = np.stack([(ii.ravel() + 0.5) * l0, (jj.ravel() + 0.5) * l0], 1) * stretch
+    if jitter:
+        pos += np.random.default_rng(seed).uniform(-jitter, jitter, pos.shape) * l0
+    ps = ParticleSystem(pos, np.full(len(pos), FLUID, np.int32), (-5 * l0, -5 * l0),
+                        ((nx + 5) * l0 * stretch, (ny + 5) * l0 * stretch), 3.1 * l0, l0)
+    opts = {"scheme": "cmps-hs", **(mps or {})}
+    fluid = MPSFluid(ps, density=RHO, viscosity=0.0, gravity=(0.0, -G), radius_gradient=2.1, radius_laplacian=3.1,
+                     surface_threshold=0.97, relaxation=0.2, density_correction=0.0, **opts)
+    ps.build_neighbour_list()
+    return ps, fluid, pos
+
+
+def projection_residual(mps: dict | None = None, n: int = 24, mode: str = "compression", dt: float = 1e-3) -> float:
+    """One pressure projection of u* on an n x n block (surface rows p = 0, direct solve): the mean HS rate
+    Dn/Dt of the projected velocity over the particles within n/4 l0 of the centre, divided by that of u*.
+    ``mode``: 'compression' u* = -eps (x - xc) (div = -2 eps), or 'wave' u* = -eps (L/pi) sin(pi (x - xc)/L)
+    per component (div = -eps sum cos(pi (x - xc)/L), largest at the centre)."""
+    from .fluid.ppe import DirectSolver
+
+    l0 = 0.01
+    ps, fluid, pos = lattice_block(n, n, l0, mps=mps)
+    L = n * l0
+    c = pos - 0.5 * L
+    eps = 1e-3
+    if mode == "compression":
+        u = -eps * c
+    else:
+        u = -eps * (L / np.pi) * np.sin(np.pi * c / L)
+    fluid.vel_star.from_numpy(u)
+    fluid.assemble_ppe(dt)
+    DirectSolver(fluid).solve()
+    grad = ti.Vector.field(2, float, ps.n)
+    fluid.eval_gradient(ps.pressure, grad)
+    vel = ti.Vector.field(2, float, ps.n)
+    n_out = ti.field(float, ps.n)
+    rate = ti.field(float, ps.n)
+    centre = np.linalg.norm(c, axis=1) < n * l0 / 4
+    vel.from_numpy(u)
+    fluid.eval_number_density(vel, n_out, rate)
+    before = rate.to_numpy()[centre].mean()
+    vel.from_numpy(u - dt / RHO * grad.to_numpy())
+    fluid.eval_number_density(vel, n_out, rate)
+    return float(rate.to_numpy()[centre].mean() / before)
+
+
+def gradient_error(jitter: float, mps: dict | None = None, nx: int = 20, ny: int = 12, depth: float = 36.0,
+                   seed: int = 0) -> dict:
+    """Hydrostatic p = rho g (depth l0 - y) on an nx x ny lattice block jittered by ``jitter`` l0 (the block
+    spans y in [0, ny l0], so the particles sampled, 3 l0 or more inside the block, lie 27-33 l0 deep at the
+    defaults). Returns ``rms``: RMS |grad p - (0, -rho g)| / (rho g) over those particles, and ``momentum``:
+    |sum_i grad p_i| / sum_i |grad p_i| over the whole block for a random pressure field (0 for an
+    antisymmetric pair sum)."""
+    l0 = 0.01
+    ps, fluid, pos = lattice_block(nx, ny, l0, jitter, seed, mps)
+    phi = ti.field(float, ps.n)
+    out = ti.Vector.field(2, float, ps.n)
+    phi.from_numpy(RHO * G * (depth * l0 - pos[:, 1]))
+    fluid.eval_gradient(phi, out)
+    g = out.to_numpy()
+    inner = np.all((pos > 3 * l0) & (pos < np.array([nx, ny]) * l0 - 3 * l0), axis=1)
+    err = np.linalg.norm(g[inner] - np.array([0.0, -RHO * G]), axis=1) / (RHO * G)
+    phi.from_numpy(np.random.default_rng(seed + 1).uniform(0, 1e3, ps.n))
+    fluid.eval_gradient(phi, out)
+    g = out.to_numpy()
+    return {"rms": float(np.sqrt(np.mean(err ** 2))),
+            "momentum": float(np.linalg.norm(g.sum(0)) / np.abs(g).sum())}
+
+
+def neighbourhood(pos: np.ndarray, types: np.ndarray, l0: float, radius: float = 3.1):
+    """Per particle: the neighbour count within radius l0 (non-ghost particles) and the asymmetry
+    |sum_j (r_ij/r) w_ij| / n0 at that radius (w = re/r - 1), by brute force (small sets)."""
+    from .fluid.mps import _lattice_offsets
+
+    _, r0 = _lattice_offsets(radius, 2)
+    n0 = np.sum(radius / r0 - 1.0)
+    live = types != GHOST
+    P = pos[live]
+    count = np.zeros(len(pos), int)
+    asym = np.zeros(len(pos))
+    re = radius * l0
+    for i in np.flatnonzero(live):
+        d = P - pos[i]
+        r = np.linalg.norm(d, axis=1)
+        m = (r > 0) & (r < re)
+        count[i] = m.sum()
+        w = re / r[m] - 1.0
+        asym[i] = np.linalg.norm((d[m] / r[m, None] * w[:, None]).sum(0)) / n0
+    return count, asym
+
+
+def surface_misflags(sim) -> dict:
+    """Fluid particles the step set to p = 0 (``is_surface``) whose neighbourhood within 3.1 l0 is full and
+    symmetric: at least as many neighbours as the lattice (28) and asymmetry below 0.1 of a flat surface's."""
+    from .fluid.mps import flat_surface_asymmetry, lattice_count
+
+    st = sim.ps.state_numpy()
+    types = st["type"]
+    flagged = (sim.fluid.is_surface.to_numpy() == 1) & (types == FLUID)
+    count, asym = neighbourhood(st["pos"], types, sim.l0)
+    full = (count >= lattice_count(3.1)) & (asym < 0.1 * flat_surface_asymmetry(3.1))
+    return {"flagged": int(flagged.sum()), "full": int((flagged & full).sum())}
+
+
+def dam_break_misflags(n: int = 20, times=(0.05, 0.1, 0.15, 0.2, 0.25), mps: dict | None = None, a: float = 0.05,
+                       threads: int = 1) -> list[dict]:
+    """``surface_misflags`` at the given times [s] of the Martin & Moyce dam break (column a x 2a, l0 = a/n)."""
+    from .config import case_from_dict
+    from .simulation import Simulation
+
+    l0 = a / n
+    sim = Simulation(case_from_dict({"backend": {"threads": threads},
+                                     "domain": {"tank": {"width": 5 * a, "height": 2.4 * a}, "particle_spacing": l0},
+                                     "fluid": {"blocks": [{"x": [0, a], "y": [0, 2 * a]}]}, "mps": dict(mps or {}),
+                                     "time": {"end": max(times)}}))
+    out = []
+    for t in times:
+        sim.advance_to(t)
+        out.append({"t": t, **surface_misflags(sim)})
+    return out

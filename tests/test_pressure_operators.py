@@ -1,0 +1,92 @@
+"""Pressure-operator causes of issue 11 and their cures (taichi_mps/operator_checks.py; README "Pressure operators").
+
+Each test states the measured figure, the reference value and why its tolerance is what it is.
+"""
+import numpy as np
+import pytest
+
+from taichi_mps.backend import init_taichi
+from taichi_mps.fluid.mps import hs_lattice_factor
+from taichi_mps.operator_checks import gradient_error, lattice_block, projection_residual
+
+
+@pytest.fixture(autouse=True)
+def _taichi():
+    init_taichi("cpu", "f64", 1)
+
+
+@pytest.mark.parametrize("mode", ["compression", "wave"])
+def test_one_projection_removes_the_divergence_of_a_smooth_field(mode):
+    """u* smooth and compressive on a 24 x 24 block, one PPE solve and projection: the HS rate left in the
+    middle, as a share of the rate before. The paper's source counts kappa n0 div u (kappa = 1.4175 at
+    re = 2.1 l0), so it leaves 1 - kappa (measured -0.421 compression, -0.416 wave: a sign flip, the
+    step-to-step alternation); the deviation from -0.4175 is the projection's own discretisation error,
+    under 0.005 here, hence tolerance 0.01. With ``hs_kappa`` the rate left must be under 1 % (measured
+    -0.0027 and +0.0013)."""
+    kappa = hs_lattice_factor(2.1)
+    assert kappa == pytest.approx(1.4175, abs=1e-4)
+    assert projection_residual({}, mode=mode) == pytest.approx(1.0 - kappa, abs=0.01)
+    assert abs(projection_residual({"hs_kappa": True}, mode=mode)) < 0.01
+
+
+def test_gradient_of_hydrostatic_field_on_jittered_lattice():
+    """p = rho g (36 l0 - y), particles 27-33 l0 deep, positions jittered by 2 % of l0. RMS error of grad p in
+    units of rho g: the CMPS pair sum (p_i + p_j) carries 2 p_i sum r w / r^2 (measured 2.18; with the
+    corrective matrix, ``gradient_correction``, 2.19: GC fixes the second moment, not this first-moment term), the standard gradient
+    0.074, the consistent one (GC with p_j - p_i) is exact for a linear field on any arrangement (round-off,
+    < 1e-9). Momentum: over a random pressure field the CMPS forces sum to zero (< 1e-12 of the summed
+    magnitudes), the consistent and standard ones do not (> 1e-3)."""
+    cmps = gradient_error(0.02, {})
+    assert cmps["rms"] > 1.0
+    assert cmps["momentum"] < 1e-12
+    std = gradient_error(0.02, {"gradient": "standard"})
+    assert std["rms"] < 0.1
+    cons = gradient_error(0.02, {"gradient": "consistent"})
+    assert cons["rms"] < 1e-9
+    assert cons["momentum"] > 1e-3 and std["momentum"] > 1e-3
+
+
+@pytest.mark.parametrize("detection", ["density", "count", "asymmetry"])
+def test_surface_detection_of_an_expanded_block(detection):
+    """A 16 x 16 lattice block stretched by 2 % (n* = 0.944 n0 < beta n0 = 0.97 n0 in the middle, where the
+    neighbourhood is full and symmetric). n* alone flags every particle of the block as free surface; with
+    the neighbour-count or asymmetry test only the particles within 2 l0 of the block's edge may be flagged,
+    and every outer-row particle must still be."""
+    ps, fluid, pos = lattice_block(16, 16, 0.01, mps={"surface_detection": detection}, stretch=1.02)
+    fluid.vel_star.fill(0.0)
+    fluid.assemble_ppe(1e-3)
+    surface = fluid.is_surface.to_numpy() == 1
+    l0 = 0.0102
+    edge = np.min(np.minimum(pos, 16 * l0 - pos), axis=1) / l0   # distance to the block's edge in l0
+    assert surface[edge < 1].all()
+    if detection == "density":
+        assert surface.all()
+    else:
+        assert not surface[edge > 2].any()
+
+
+def test_wall_pressure_extrapolation_is_hydrostatic():
+    """wall_pressure: extrapolate. A still column with the fluid pressure set to rho g (H - y): after the
+    correction the wall rows under the column (away from the side walls) carry rho g (H - y) as well,
+    extrapolated with dp/dn = rho g.n from the fluid above (exact for a linear field: tolerance 1e-9 of
+    rho g H)."""
+    from taichi_mps.config import case_from_dict
+    from taichi_mps.geometry import FLUID, WALL
+    from taichi_mps.simulation import Simulation
+
+    H, l0 = 0.05, 0.005
+    sim = Simulation(case_from_dict({"domain": {"tank": {"width": 0.06, "height": 0.06}, "particle_spacing": l0},
+                                     "fluid": {"blocks": [{"x": [0.0, 0.06], "y": [0.0, H]}]},
+                                     "mps": {"wall_pressure": "extrapolate"}, "time": {"end": 1.0}}))
+    ps = sim.ps
+    ps.build_neighbour_list()
+    pos = ps.pos.to_numpy()
+    types = ps.type.to_numpy()
+    rho_g = 1000.0 * 9.81
+    ps.pressure.from_numpy(np.where(types == FLUID, rho_g * (H - pos[:, 1]), 0.0))
+    sim.fluid.vel_star.from_numpy(np.zeros_like(pos))
+    sim.fluid.correct(0.0)
+    p = ps.pressure.to_numpy()
+    floor = (types == WALL) & (pos[:, 1] < 0) & (pos[:, 0] > 4 * l0) & (pos[:, 0] < 0.06 - 4 * l0)
+    assert floor.sum() == 2 * 4
+    np.testing.assert_allclose(p[floor], rho_g * (H - pos[floor, 1]), atol=1e-9 * rho_g * H)
