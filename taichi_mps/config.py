@@ -120,8 +120,9 @@ class MPSConfig:
     gradient_correction: bool = False   # corrective matrix on the gradient (GC, Khayyer & Gotoh 2011)
     wall_pressure: Literal["ppe", "extrapolate"] = "ppe"   # extrapolate: wall rows take p from the fluid with
     #                                 dp/dn = rho g.n (Adami, Hu & Adams 2012, MPS form), a Dirichlet value in the PPE
-    surface_detection: Literal["density", "count", "asymmetry"] = "density"   # n* < beta n0 alone, or also a
-    #                                 neighbour-count (Lee et al. 2011) or asymmetry (Khayyer, Gotoh & Shao 2009) test
+    surface_detection: Literal["auto", "density", "count", "asymmetry"] = "auto"   # n* < beta n0 alone, or also a
+    #                                 neighbour-count (Lee et al. 2011) or asymmetry (Khayyer, Gotoh & Shao 2009)
+    #                                 test; auto: asymmetry for cmps-hs, density for standard
     pressure_solver: PressureSolverConfig = _sub(PressureSolverConfig)
     collision: CollisionConfig = _sub(CollisionConfig)
 

@@ -154,7 +154,7 @@ class Simulation:
                               collision=m.collision, variable_density=self._variable_density(),
                               hs_kappa=m.hs_kappa, source_correction=m.source_correction,
                               gradient_correction=m.gradient_correction, wall_pressure=m.wall_pressure,
-                              surface_detection=m.surface_detection)
+                              surface_detection=self._surface_detection())
         self.solver = make_pressure_solver(self.fluid, m.pressure_solver, case.backend.arch)
         self.ppe_method = resolve_method(m.pressure_solver, case.backend.arch, self.fluid.ps.n)
         if case.backend.arch != "cpu":
@@ -197,6 +197,15 @@ class Simulation:
                      "cmps for the momentum-conserving pair sum)")
             return "standard"
         return m.gradient
+
+    def _surface_detection(self) -> str:
+        """mps.surface_detection, 'auto' resolved: 'asymmetry' for cmps-hs (still column, widths 0.09 and 0.1 m:
+        floor scatter 8.9 -> 2.0 %, step-to-step std 37 -> 1.7 % of rho g H; README "Pressure operators"; 'count'
+        measures the same there but blew up the a/40 dam break at t = 0.046 s), 'density' for standard MPS."""
+        m = self.case.mps
+        if m.surface_detection != "auto":
+            return m.surface_detection
+        return "asymmetry" if m.scheme == "cmps-hs" else "density"
 
     def _variable_density(self) -> bool:
         from .coupling import needs_variable_density

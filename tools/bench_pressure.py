@@ -3,6 +3,8 @@
 
     python tools/bench_pressure.py                                  # every variant, widths 0.09 0.1
     python tools/bench_pressure.py --variants base kappa --widths 0.1 --threads 1
+    python tools/bench_pressure.py --front --variants base kappa     # Martin & Moyce front at a/20 instead
+    python tools/bench_pressure.py --misflags --variants base surface-count surface-asym   # dam-break p = 0 flags
 
 A variant is a name from VARIANTS (mps keys over the default cmps-hs scheme). Columns: mean of
 p / (rho g (H - y)) along the floor, its spatial scatter (noise), the time std of each floor particle's
@@ -23,25 +25,26 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 os.environ.setdefault("TI_SKIP_VERSION_CHECK", "ON")
 
-VARIANTS = {
-    "base": {},
+OLD = {"surface_detection": "density"}   # the free-surface test before issue 11 (n* alone)
+VARIANTS = {   # mps keys over the defaults (cmps-hs)
+    "base": OLD,                               # cmps-hs as before issue 11
     "standard": {"scheme": "standard"},
-    "kappa": {"hs_kappa": True},
-    "ecs": {"source_correction": "ecs"},
-    "kappa+ecs": {"hs_kappa": True, "source_correction": "ecs"},
-    "gc": {"gradient_correction": True},
-    "std-grad": {"gradient": "standard"},
-    "std-grad+gc": {"gradient": "standard", "gradient_correction": True},
-    "consistent": {"gradient": "consistent"},
-    "wall": {"wall_pressure": "extrapolate"},
-    "ecs+wall": {"source_correction": "ecs", "wall_pressure": "extrapolate"},
-    "kappa+consistent": {"hs_kappa": True, "gradient": "consistent"},
-    "kappa+wall+consistent": {"hs_kappa": True, "wall_pressure": "extrapolate", "gradient": "consistent"},
-    "std-grad+kappa": {"gradient": "standard", "hs_kappa": True},
-    "std-grad+kappa+wall": {"gradient": "standard", "hs_kappa": True, "wall_pressure": "extrapolate"},
-    "surface-count": {"surface_detection": "count"},
-    "surface-asym": {"surface_detection": "asymmetry"},
-    "kappa+wall": {"hs_kappa": True, "wall_pressure": "extrapolate"},
+    "standard+count": {"scheme": "standard", "surface_detection": "count"},
+    "kappa": {**OLD, "hs_kappa": True},
+    "ecs": {**OLD, "source_correction": "ecs"},
+    "gc": {**OLD, "gradient_correction": True},
+    "std-grad": {**OLD, "gradient": "standard"},
+    "std-grad+gc": {**OLD, "gradient": "standard", "gradient_correction": True},
+    "consistent": {**OLD, "gradient": "consistent"},
+    "wall": {**OLD, "wall_pressure": "extrapolate"},
+    "kappa+wall": {**OLD, "hs_kappa": True, "wall_pressure": "extrapolate"},
+    "count": {"surface_detection": "count"},
+    "asymmetry": {"surface_detection": "asymmetry"},   # the new default
+    "count+kappa": {"surface_detection": "count", "hs_kappa": True},
+    "count+ecs": {"surface_detection": "count", "source_correction": "ecs"},
+    "count+wall": {"surface_detection": "count", "wall_pressure": "extrapolate"},
+    "count+kappa+wall": {"surface_detection": "count", "hs_kappa": True, "wall_pressure": "extrapolate"},
+    "count+std-grad": {"surface_detection": "count", "gradient": "standard"},
 }
 
 
@@ -51,8 +54,14 @@ def main():
     ap.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
     ap.add_argument("--T", type=float, default=3.0)
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--front", action="store_true",
+                    help="Martin & Moyce surge front at a/20 (RMS vs experiment and vs the base variant)")
+    ap.add_argument("--misflags", action="store_true",
+                    help="dam break a/20: surface particles (p = 0) with a full, symmetric neighbourhood")
     ap.add_argument("--json", default=str(ROOT / "out" / "bench_pressure.json"))
     args = ap.parse_args()
+    if args.front or args.misflags:
+        return dam_break(args)
     from taichi_mps.backend import init_taichi
     from taichi_mps.validation import still_column
 
@@ -81,6 +90,41 @@ def main():
                   f"{np.mean([r['step_std'] for r in sel]):.4f}  floor bias "
                   f"{np.mean([r['row_bias']['fluid_floor'] for r in sel]):+.3f}  kinetic "
                   f"{np.mean([r['kinetic'] for r in sel]):.2e}")
+    Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.json).write_text(json.dumps(rows, indent=2))
+    print(f"wrote {args.json}")
+
+
+def dam_break(args):
+    from taichi_mps.backend import init_taichi
+    from taichi_mps.operator_checks import dam_break_misflags
+    from taichi_mps.validation import read_martin_moyce, rms_rel, surge_front
+
+    init_taichi("cpu", "f64", args.threads)
+    rows = []
+    if args.misflags:
+        times = (0.05, 0.1, 0.15, 0.2, 0.25)
+        print(f"{'variant':>24}  flagged / with a full, symmetric neighbourhood at t = {times} s", flush=True)
+        for v in args.variants:
+            try:
+                m = dam_break_misflags(20, times, {**VARIANTS[v]}, threads=args.threads)
+            except Exception as e:
+                print(f"{v:>24} failed: {e}", flush=True)
+                continue
+            rows.append({"variant": v, "misflags": m})
+            print(f"{v:>24}  " + "  ".join(f"{r['flagged']}/{r['full']}" for r in m), flush=True)
+    if args.front:
+        T, Zref = read_martin_moyce()
+        T, Zref = T[T <= 3.5], Zref[T <= 3.5]
+        print(f"{'variant':>24} {'RMS vs exp':>10}  Z(T)", flush=True)
+        for v in args.variants:
+            try:
+                Z = surge_front(0.05, 20, T, {**VARIANTS[v]}, threads=args.threads)
+            except Exception as e:
+                print(f"{v:>24} failed: {e}", flush=True)
+                continue
+            rows.append({"variant": v, "Z": Z.tolist(), "rms_rel_vs_experiment": rms_rel(Z, Zref)})
+            print(f"{v:>24} {rms_rel(Z, Zref):>10.4f}  " + " ".join(f"{z:.3f}" for z in Z), flush=True)
     Path(args.json).parent.mkdir(parents=True, exist_ok=True)
     Path(args.json).write_text(json.dumps(rows, indent=2))
     print(f"wrote {args.json}")

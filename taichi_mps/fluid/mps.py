@@ -192,6 +192,11 @@ class MPSFluid:
             rij = self.ps.pos[j] - self.ps.pos[i]
             r = rij.norm()
             if 0.0 < r < self.re_n:
+                if ti.static(self.wall_extrapolate):
+                    # the wall's dp/dn = rho g.n already stops the approach to the wall: counting it in the
+                    # source as well doubles the support (measured: floor +7.7 % over hydrostatic)
+                    if self.ps.type[j] == WALL:
+                        continue
                 s -= self.re_n / (r * r * r) * rij.dot(vel[j] - vel[i])
         return s
 
@@ -316,6 +321,7 @@ class MPSFluid:
             sparse = c < COUNT_FRACTION * self.count0
         elif ti.static(self.surface_detection == "asymmetry"):
             a = ti.Vector.zero(float, self.dim)
+            c = 0
             for k in range(self.ps.neighbour_count[i]):
                 j = self.ps.neighbours[i, k]
                 rij = self.ps.pos[j] - self.ps.pos[i]
@@ -323,7 +329,9 @@ class MPSFluid:
                 w = weight(r, self.re_lap)
                 if w > 0.0:
                     a += rij * (w / r)
-            sparse = a.norm() > ASYMMETRY_FRACTION * self.asym_flat * self.n0_lap
+                    c += 1
+            # a sparse but balanced cloud (a splash drop) has a small |a| too: half the neighbours is the floor
+            sparse = a.norm() > ASYMMETRY_FRACTION * self.asym_flat * self.n0_lap or c < 0.5 * self.count0
         return sparse
 
     @ti.func
