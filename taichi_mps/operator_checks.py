@@ -42,10 +42,10 @@ def lattice_block(nx: int, ny: int, l0: float = 0.01, jitter: float = 0.0, seed:
     return ps, fluid, pos
 
 
-def projection_residual(mps: dict | None = None, n: int = 24, mode: str = "compression", dt: float = 1e-3) -> float:
+def projection_residual(mps: dict | None = None, n: int = 24, modes=("compression", "wave"), dt: float = 1e-3) -> dict:
     """One pressure projection of u* on an n x n block (surface rows p = 0, direct solve): the mean HS rate
-    Dn/Dt of the projected velocity over the particles within n/4 l0 of the centre, divided by that of u*.
-    ``mode``: 'compression' u* = -eps (x - xc) (div = -2 eps), or 'wave' u* = -eps (L/pi) sin(pi (x - xc)/L)
+    Dn/Dt of the projected velocity over the particles within n/4 l0 of the centre, divided by that of u*,
+    for each mode: 'compression' u* = -eps (x - xc) (div = -2 eps), 'wave' u* = -eps (L/pi) sin(pi (x - xc)/L)
     per component (div = -eps sum cos(pi (x - xc)/L), largest at the centre)."""
     from .fluid.ppe import DirectSolver
 
@@ -54,25 +54,26 @@ def projection_residual(mps: dict | None = None, n: int = 24, mode: str = "compr
     L = n * l0
     c = pos - 0.5 * L
     eps = 1e-3
-    if mode == "compression":
-        u = -eps * c
-    else:
-        u = -eps * (L / np.pi) * np.sin(np.pi * c / L)
-    fluid.vel_star.from_numpy(u)
-    fluid.assemble_ppe(dt)
-    DirectSolver(fluid).solve()
     grad = ti.Vector.field(2, float, ps.n)
-    fluid.eval_gradient(ps.pressure, grad)
     vel = ti.Vector.field(2, float, ps.n)
     n_out = ti.field(float, ps.n)
     rate = ti.field(float, ps.n)
     centre = np.linalg.norm(c, axis=1) < n * l0 / 4
-    vel.from_numpy(u)
-    fluid.eval_number_density(vel, n_out, rate)
-    before = rate.to_numpy()[centre].mean()
-    vel.from_numpy(u - dt / RHO * grad.to_numpy())
-    fluid.eval_number_density(vel, n_out, rate)
-    return float(rate.to_numpy()[centre].mean() / before)
+    solver = DirectSolver(fluid)
+    out = {}
+    for mode in modes:
+        u = -eps * c if mode == "compression" else -eps * (L / np.pi) * np.sin(np.pi * c / L)
+        fluid.vel_star.from_numpy(u)
+        fluid.assemble_ppe(dt)
+        solver.solve()
+        fluid.eval_gradient(ps.pressure, grad)
+        vel.from_numpy(u)
+        fluid.eval_number_density(vel, n_out, rate)
+        before = rate.to_numpy()[centre].mean()
+        vel.from_numpy(u - dt / RHO * grad.to_numpy())
+        fluid.eval_number_density(vel, n_out, rate)
+        out[mode] = float(rate.to_numpy()[centre].mean() / before)
+    return out
 
 
 def gradient_error(jitter: float, mps: dict | None = None, nx: int = 20, ny: int = 12, depth: float = 36.0,

@@ -15,8 +15,7 @@ def _taichi():
     init_taichi("cpu", "f64", 1)
 
 
-@pytest.mark.parametrize("mode", ["compression", "wave"])
-def test_one_projection_removes_the_divergence_of_a_smooth_field(mode):
+def test_one_projection_removes_the_divergence_of_a_smooth_field():
     """u* smooth and compressive on a 24 x 24 block, one PPE solve and projection: the HS rate left in the
     middle, as a share of the rate before. The paper's source counts kappa n0 div u (kappa = 1.4175 at
     re = 2.1 l0), so it leaves 1 - kappa (measured -0.421 compression, -0.416 wave: a sign flip, the
@@ -25,8 +24,10 @@ def test_one_projection_removes_the_divergence_of_a_smooth_field(mode):
     -0.0027 and +0.0013)."""
     kappa = hs_lattice_factor(2.1)
     assert kappa == pytest.approx(1.4175, abs=1e-4)
-    assert projection_residual({}, mode=mode) == pytest.approx(1.0 - kappa, abs=0.01)
-    assert abs(projection_residual({"hs_kappa": True}, mode=mode)) < 0.01
+    for mode, left in projection_residual({}).items():
+        assert left == pytest.approx(1.0 - kappa, abs=0.01), mode
+    for mode, left in projection_residual({"hs_kappa": True}).items():
+        assert abs(left) < 0.01, mode
 
 
 def test_gradient_of_hydrostatic_field_on_jittered_lattice():

@@ -16,6 +16,11 @@ Choices (documented in the README):
     sides of the interface, the projection over-corrects and the pressure alternates from step to step
     (still column, l0 = H/20: floor-pressure std over steps 43 % of rho g H with, 26 % without; README).
   * standard: gradient with phat_i = min p (Koshizuka) and the source -(gamma rho / dt^2)(n* - n0)/n0.
+  * Issue-11 switches (README "Pressure operators"), each a ``ti.static`` branch: ``hs_kappa`` (HS rate / kappa),
+    ``source_correction='ecs'`` (Khayyer & Gotoh 2011), ``gradient_correction`` and ``gradient='consistent'``
+    (corrective matrix), ``wall_pressure='extrapolate'`` (Adami et al. 2012: wall rows Dirichlet at the
+    value extrapolated with dp/dn = rho g.n after the last solve), ``surface_detection`` 'count' / 'asymmetry'
+    (a second test for n* < beta n0; 'asymmetry' is the cmps-hs default).
   * Negative pressure is clipped to 0 in the gradient (not in the stored solution).
   * Dummy particles count in n only; wall particles take part in the PPE and in the free-surface test.
   * Particle roles (not types) decide what a particle does: ``moves_freely`` (fluid, and the solid
