@@ -122,7 +122,7 @@ class MPSConfig:
     #                                 dp/dn = rho g.n (Adami, Hu & Adams 2012, MPS form), a Dirichlet value in the PPE
     surface_detection: Literal["auto", "density", "count", "asymmetry"] = "auto"   # n* < beta n0 alone, or also a
     #                                 neighbour-count (Lee et al. 2011) or asymmetry (Khayyer, Gotoh & Shao 2009)
-    #                                 test; auto: asymmetry for cmps-hs, density for standard
+    #                                 test; auto: density (asymmetry proposed for cmps-hs, README)
     pressure_solver: PressureSolverConfig = _sub(PressureSolverConfig)
     collision: CollisionConfig = _sub(CollisionConfig)
 
