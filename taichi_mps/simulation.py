@@ -156,7 +156,10 @@ class Simulation:
                               radius_laplacian=m.radius_laplacian, surface_threshold=m.surface_threshold,
                               relaxation=m.relaxation, density_correction=m.density_correction,
                               wall_source=m.wall_source, gradient=self._gradient(), source=m.source,
-                              collision=m.collision, variable_density=self._variable_density())
+                              collision=m.collision, variable_density=self._variable_density(),
+                              hs_kappa=m.hs_kappa, source_correction=m.source_correction,
+                              gradient_correction=m.gradient_correction, wall_pressure=m.wall_pressure,
+                              surface_detection=self._surface_detection())
         self.solver = make_pressure_solver(self.fluid, m.pressure_solver, case.backend.arch)
         self.ppe_method = resolve_method(m.pressure_solver, case.backend.arch, self.fluid.ps.n)
         if case.backend.arch != "cpu":
@@ -199,6 +202,17 @@ class Simulation:
                      "cmps for the momentum-conserving pair sum)")
             return "standard"
         return m.gradient
+
+    def _surface_detection(self) -> str:
+        """mps.surface_detection, 'auto' resolved: 'density' (n* alone) for both schemes today. 'asymmetry' measures
+        best for cmps-hs (still column, widths 0.09 and 0.1 m: floor scatter 8.9 -> 2.0 %, step-to-step std
+        37 -> 1.7 % of rho g H; README "Pressure operators") but the start-up sloshing decays later: the
+        still-column velocity probe of tests/test_probes.py reads 1.7 mm/s over t in (0.75, 1.5] s (limit 1 mm/s;
+        6e-5 m/s over (1, 2.5] s, against 1.4e-4 with n* alone), so it is not the default yet."""
+        m = self.case.mps
+        if m.surface_detection != "auto":
+            return m.surface_detection
+        return "density"
 
     def _variable_density(self) -> bool:
         from .coupling import needs_variable_density
