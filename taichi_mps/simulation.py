@@ -204,15 +204,15 @@ class Simulation:
         return m.gradient
 
     def _surface_detection(self) -> str:
-        """mps.surface_detection, 'auto' resolved: 'density' (n* alone) for both schemes today. 'asymmetry' measures
-        best for cmps-hs (still column, widths 0.09 and 0.1 m: floor scatter 8.9 -> 2.0 %, step-to-step std
-        37 -> 1.7 % of rho g H; README "Pressure operators") but the start-up sloshing decays later: the
-        still-column velocity probe of tests/test_probes.py reads 1.7 mm/s over t in (0.75, 1.5] s (limit 1 mm/s;
-        6e-5 m/s over (1, 2.5] s, against 1.4e-4 with n* alone), so it is not the default yet."""
+        """mps.surface_detection, 'auto' resolved: 'asymmetry' for cmps-hs, 'density' (n* alone) for standard.
+        'asymmetry' measures best for cmps-hs (still column, widths 0.09 and 0.1 m: floor scatter 8.9 -> 2.0 %,
+        step-to-step std 37 -> 1.7 % of rho g H; README "Pressure operators"); its start-up sloshing decays
+        later (the still-column velocity probe reads 1.7 mm/s over t in (0.75, 1.5] s, 6e-5 m/s over (1, 2.5] s
+        against 1.4e-4 with n* alone)."""
         m = self.case.mps
         if m.surface_detection != "auto":
             return m.surface_detection
-        return "density"
+        return "asymmetry" if m.scheme == "cmps-hs" else "density"
 
     def _variable_density(self) -> bool:
         from .coupling import needs_variable_density

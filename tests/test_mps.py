@@ -189,13 +189,17 @@ def test_hydrostatic_spurious_motion_lower_with_cmps_hs(hydrostatic):
     assert hydrostatic["cmps-hs"]["kinetic"] < 0.1 * hydrostatic["standard"]["kinetic"]
 
 
-@pytest.mark.xfail(reason="spatial scatter of the floor pressure is not lower with CMPS-HS: over column widths "
-                          "0.08-0.11 m it is 4.7-13.0 % (mean 7.5 %) against 4.3-4.6 % for standard MPS with the free "
-                          "surface by n* alone (the default); mps.surface_detection: asymmetry gives 1.7-2.3 % "
-                          "(tests/test_pressure_operators.py, README 'Pressure operators')", strict=False)
 def test_hydrostatic_floor_noise_lower_with_cmps_hs(hydrostatic):
-    """Issue target: spatial scatter of p / (rho g (H - y)) along the floor row lower with CMPS-HS."""
-    assert hydrostatic["cmps-hs"]["noise"] < hydrostatic["standard"]["noise"]
+    """Issue 11 targets, still column (width 0.1 m, floor row every step over [1, 3] s): the spatial scatter of
+    p / (rho g (H - y)) along the floor is lower with CMPS-HS than with standard MPS and below 2 %, and each
+    floor particle's pressure varies from step to step by less than 10 % of rho g H. Measured with the default
+    surface test of CMPS-HS (asymmetry): scatter 1.65 % against 4.53 % for standard MPS, step std 0.61 %
+    against 13.7 % of rho g H; with n* alone CMPS-HS scattered 7.5 % (4.7-13.0 % over widths 0.08-0.11 m) with
+    a step std of 30-37 %."""
+    cmps, std = hydrostatic["cmps-hs"], hydrostatic["standard"]
+    assert cmps["noise"] < std["noise"]
+    assert cmps["noise"] < 0.02
+    assert cmps["step_std"] < 0.10
 
 
 def martin_moyce():

@@ -93,17 +93,5 @@ def test_wall_pressure_extrapolation_is_hydrostatic():
     np.testing.assert_allclose(p[floor], rho_g * (H - pos[floor, 1]), atol=1e-9 * rho_g * H)
 
 
-@pytest.mark.slow
-def test_still_column_with_the_asymmetry_surface_test():
-    """Issue 11 targets in the still column (H = 0.1 m, width 0.1 m, l0 = 5 mm, every step over t in [1, 2] s)
-    with ``surface_detection: asymmetry``: floor scatter below standard MPS's 4.4 % (measured 2.2 %; with n*
-    alone 7.5 %) and the floor pressure's std from step to step below 10 % of rho g H (measured 1.1 %; with n*
-    alone 30 %). The issue's 2 % scatter is met only in the mean over widths 0.09 and 0.1 m (1.70, 2.25 % over
-    [1, 3] s), so it is not asserted here."""
-    init_taichi("cpu", "f64", 2)
-    from taichi_mps.validation import still_column
-
-    r = still_column({"surface_detection": "asymmetry"}, width=0.1, T=2.0)
-    assert r["noise"] < 0.044
-    assert r["step_std"] < 0.10
-    assert r["mean"] == pytest.approx(1.0, abs=0.03)
+# The still column with the default surface test of CMPS-HS (asymmetry) against the issue's targets:
+# tests/test_mps.py::test_hydrostatic_floor_noise_lower_with_cmps_hs.

@@ -139,32 +139,28 @@ def test_probes_nothing_reaches_read_zero_and_the_floor():
 @pytest.fixture(scope="module")
 def still_column_probes():
     from taichi_mps.validation import still_column_probes as run
-    return run({"scheme": "cmps-hs"}, T=1.5, t_settle=0.75)
+    return run({"scheme": "cmps-hs"}, T=2.0, t_settle=1.0)   # after the start-up transient, as the other still-column tests
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("name", ["mid_025", "mid_050", pytest.param("mid_075", marks=pytest.mark.xfail(
-    reason="near the surface the probe reads 2.9 % low (0.9705 at t in (0.75, 1.5] s, 0.9707 over (1, 2] s): the "
-           "MPS liquid compresses about 1 % under its own weight, so the surface sits 0.9-1.4 % of H low (gauge "
-           "0.987-0.991 H), which is 4-6 % of H - y at y = 0.75 H", strict=False))])
+@pytest.mark.parametrize("name", ["mid_025", "mid_050", "mid_075"])
 def test_still_column_pressure_probe_reads_hydrostatic(still_column_probes, name):
-    """Still column H = 0.1 m, l0 = H/20, CMPS-HS, mean over every step of t in (0.75, 1.5] s: a pressure
-    probe at mid-width reads rho g (H - y) within 2 % (issue 11; the MPS liquid compresses about 1 % under
-    its own weight, so the surface and the pressure sit up to ~1 % low; measured 1.0008 / 0.9909 / 0.9705 at
-    y = 0.25 / 0.5 / 0.75 H with equal steps to the output times)."""
+    """Still column H = 0.1 m, l0 = H/20, CMPS-HS, mean over every step of t in (1, 2] s: a pressure probe at
+    mid-width reads rho g (H - y) within 2 % (issue 11; the MPS liquid compresses about 1 % under its own
+    weight, so the surface and the pressure sit up to ~1 % low). Measured 0.992 / 0.991 / 0.982 at
+    y = 0.25 / 0.5 / 0.75 H with the default surface test (asymmetry); with n* alone the probe at 0.75 H read
+    0.971."""
     value, want = still_column_probes[name]
     assert value == pytest.approx(want, rel=0.02)
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("name", ["floor", pytest.param("wall", marks=pytest.mark.xfail(
-    reason="the fluid next to the side wall carries 2 % more than rho g (H - y): measured 1.0215 at x = 0, "
-           "y = 0.025 m (mid-width at that height: 0.989; with the wall particles in the average 1.023); the "
-           "wall-pressure bias of issue 11, cause 3", strict=True))])
+@pytest.mark.parametrize("name", ["floor", "wall"])
 def test_still_column_wall_face_probe_reads_hydrostatic(still_column_probes, name):
     """Sensors on a wall face (the floor at y = 0, x = 0.05 m; the left wall x = 0 at y = 0.025 m): fluid-only
     average extrapolated to the face with dp/dn = rho g . n, within 2 % of rho g (H - y) (issue 11's probe
-    target; measured: floor 0.9805 (t in (0.75, 1.5] s), where the average with the wall particles read 0.959)."""
+    target; measured over t in (1, 2] s: floor 0.983, wall 1.012 with the default surface test (asymmetry);
+    with n* alone the wall read 1.035, the wall-pressure bias of issue 11's cause 3)."""
     value, want = still_column_probes[name]
     assert value == pytest.approx(want, rel=0.02)
 
@@ -172,8 +168,8 @@ def test_still_column_wall_face_probe_reads_hydrostatic(still_column_probes, nam
 @pytest.mark.slow
 def test_still_column_gauges_air_and_velocity(still_column_probes):
     """Wave gauges (mid-width and 2 l0 from the wall) read H within 2 % (0.4 l0; the column compresses
-    about 1 %: measured 0.984-0.987 H); the probe above the surface reads exactly 0; the velocity probe
-    reads the spurious motion only (< 1 mm/s; CMPS-HS still column: ~0.1 mm/s)."""
+    about 1 %: measured 0.984-0.993 H); the probe above the surface reads exactly 0; the velocity probe
+    reads the spurious motion only (< 1 mm/s; measured 0.42 mm/s over t in (1, 2] s)."""
     r = still_column_probes
     for name in ("gauge_mid", "gauge_side"):
         assert r[name][0] == pytest.approx(r[name][1], rel=0.02)
@@ -314,12 +310,13 @@ def impact():
     return dam_break_impact(20, {"scheme": "cmps-hs"}, threads=2, T_end=6.0)
 
 
-IMPACT_FIGURES = ("measured at H/l0 = 20, CMPS-HS: arrival T = 2.85 against 2.48 (+0.37); the moving average is "
-                  "0.66 rho g H below the experiment's at T = 2.75 (RMS 0.30 over [2.7, 5.5]). The water reaches "
+IMPACT_FIGURES = ("measured at H/l0 = 20, CMPS-HS (asymmetry surface test): arrival T = 2.71 against 2.48 (+0.24); "
+                  "the moving average is 0.64 rho g H below the experiment's at T = 2.85 (RMS 0.31 over [2.7, 5.5]); "
+                  "with n* alone +0.37, 0.66 and 0.30. The water reaches "
                   "the wall at the experiment's time, but the run-up sheet over the sensor is 1-2 particles thick "
                   "(H/l0 = 30, T = 2.6-2.75: 2-6 fluid particles within 2.1 l0, n*/n0 0.4-0.9, all free surface, "
-                  "p = 0); H/l0 = 30 / 40 / 60: arrival +0.31 / +0.26 / +0.17, average 0.65 / 0.69 / 0.67 off "
-                  "(tools/bench_impact.py)")
+                  "p = 0); H/l0 = 30 / 40 / 60 with n* alone: arrival +0.31 / +0.26 / +0.17, average 0.65 / 0.69 / 0.67 "
+                  "off (tools/bench_impact.py)")
 
 
 @pytest.mark.slow
@@ -339,8 +336,8 @@ def test_impact_moving_average_follows_the_experiment(impact):
 @pytest.mark.slow
 def test_impact_peak_of_the_average(impact):
     """Issue 11: the peak of the 0.2-T moving average within 20 % of the experiment's (0.750 rho g H, the
-    second bump at T = 5.85). Measured at H/l0 = 20: 0.773 (1.03), the bump of the noisy record; not a sign
-    of agreement: H/l0 = 30 / 40 / 60 give 0.80 / 0.69 / 0.74 (README)."""
+    second bump at T = 5.85). Measured at H/l0 = 20: 0.718 (0.96; 1.03 with n* alone), the bump of a noisy
+    record; not a sign of agreement: H/l0 = 30 / 40 / 60 gave 0.80 / 0.69 / 0.74 with n* alone (README)."""
     assert impact["peak_ratio"] == pytest.approx(1.0, abs=0.2)
 
 
