@@ -291,17 +291,23 @@ def is_finished(rec, spec: dict) -> bool:
                 and (run_dir / "checkpoints" / latest.read_text().strip()).is_file())
 
 
+def _finest_of(r: dict, rows: list[dict]) -> dict:
+    """The finest run (smallest l0) among ``rows`` of the same model as ``r`` with the other axes equal (or,
+    when there is none, of the same model)."""
+    others = {k: v for k, v in r.items() if k.startswith("axis_") and k != "axis_l0"}
+    same = [q for q in rows if q.get("model") == r.get("model")
+            and all(q.get(k) == v for k, v in others.items())] or \
+           [q for q in rows if q.get("model") == r.get("model")]
+    return min(same, key=lambda q: (q["l0"], q["case"]))
+
+
 def _finest_comparison(rows: list[dict], compare_time: float) -> None:
     """RMS of the sorted cylinder x at ``compare_time`` against the finest run (smallest l0) of the same
     model with the other axes equal (or, when there is none, of the same model)."""
     key = f"{compare_time:g}"
     have = [r for r in rows if r.get("status") == "done" and (r.get("sorted_x") or {}).get(key)]
     for r in have:
-        others = {k: v for k, v in r.items() if k.startswith("axis_") and k != "axis_l0"}
-        same = [q for q in have if q.get("model") == r.get("model")
-                and all(q.get(k) == v for k, v in others.items())] or \
-               [q for q in have if q.get("model") == r.get("model")]
-        finest = min(same, key=lambda q: (q["l0"], q["case"]))
+        finest = _finest_of(r, have)
         a, b = r["sorted_x"][key], finest["sorted_x"][key]
         if len(a) != len(b):
             continue
@@ -316,11 +322,7 @@ def _terminal_speed_convergence(rows: list[dict]) -> None:
     with the other axes equal (or, when there is none, of the same model)."""
     have = [r for r in rows if r.get("status") == "done" and r.get("terminal_speed")]
     for r in have:
-        others = {k: v for k, v in r.items() if k.startswith("axis_") and k != "axis_l0"}
-        same = [q for q in have if q.get("model") == r.get("model")
-                and all(q.get(k) == v for k, v in others.items())] or \
-               [q for q in have if q.get("model") == r.get("model")]
-        finest = min(same, key=lambda q: (q["l0"], q["case"]))
+        finest = _finest_of(r, have)
         r["terminal_speed_vs_finest"] = abs(r["terminal_speed"] - finest["terminal_speed"]) / finest["terminal_speed"]
         r["finest_case"] = finest["case"]
 
