@@ -228,8 +228,8 @@ def _xfail(model, reasons):
 _RISE = ("the liquid is compressed by about 1 % under its own weight (n/n0 up to 1.014 at the floor, weak "
          "density correction), so a body of rho_s = rho_l is lighter than the liquid it displaces and rises: "
          "a = (d rho / rho) g / (1 + C_a) ~ 0.05 m/s^2, 2.5 D in 1 s; measured rise over 1 s: ")
-NEUTRAL_XFAIL = {"two_fluid": _RISE + "1.80 D (drift 1.83 D)", "overlap_single": _RISE + "2.12 D (drift 2.13 D)",
-                 "overlap_mixed": _RISE + "2.00 D (drift 2.02 D)"}
+NEUTRAL_XFAIL = {"two_fluid": _RISE + "1.59 D (drift 1.62 D)", "overlap_single": _RISE + "1.78 D (drift 1.78 D)",
+                 "overlap_mixed": _RISE + "2.01 D (drift 2.02 D)"}
 
 
 @pytest.mark.slow
@@ -242,11 +242,12 @@ def test_neutrally_buoyant_cylinder_stays(model):
     assert r["drift"] < 0.05, r
 
 
+_HIGH = ("floats too high (the compressed liquid is denser than rho_l; in the overlap models the overlapped cells "
+         "at the waterline carry no pressure); the heave decays: ")
 FLOAT_XFAIL = {
-    "two_fluid": "draft 0.975 R (within 5 %), but the heave does not decay to half within 0.5 s: heave range 0.33 R over the first third, 0.23 R over the last; undamped by the liquid at this resolution",
-    "overlap_single": "floats 8 % of R too high: draft 0.921 R against 1.000 R (the compressed liquid is "
-                      "denser than rho_l; the overlapped cells at the waterline carry no pressure)",
-    "overlap_mixed": "floats 8 % of R too high: draft 0.922 R against 1.000 R (as overlap_single)"}
+    "two_fluid": _HIGH + "draft 0.904 R against 1.000 R, heave range 0.33 R over the first third, 0.14 R over the last",
+    "overlap_single": _HIGH + "draft 0.836 R against 1.000 R, heave 0.33 R, then 0.08 R",
+    "overlap_mixed": _HIGH + "draft 0.892 R against 1.000 R, heave 0.41 R, then 0.16 R"}
 
 
 @pytest.mark.slow
@@ -274,9 +275,9 @@ def test_cylinder_on_floor_under_still_water_stays(model):
 _DRAG = ("the drag is not in the published band (0.9-1.6) at D/l0 = 4: the liquid's numerical viscosity at 4 "
          "particles per diameter makes the disk fall at about 0.3 m/s; its convergence with resolution is in the "
          "sweep (tools/sweep_settling.yaml, README); ")
-DRAG_XFAIL = {"two_fluid": _DRAG + "C_D = 2.93, U = 0.299 m/s",
-              "overlap_single": _DRAG + "C_D = 2.57, U = 0.319 m/s",
-              "overlap_mixed": _DRAG + "C_D = 2.95, U = 0.298 m/s"}
+DRAG_XFAIL = {"two_fluid": _DRAG + "C_D = 3.46, U = 0.275 m/s",
+              "overlap_single": _DRAG + "C_D = 2.84, U = 0.304 m/s",
+              "overlap_mixed": _DRAG + "C_D = 2.87, U = 0.302 m/s"}
 
 
 @pytest.mark.slow
