@@ -314,7 +314,7 @@ def particle_snapshots(run: RunData, t_from: float = 0.0) -> list[tuple[float, d
 def free_surface_level(pos: np.ndarray, l0: float, exclude_x: Optional[tuple[float, float]] = None) -> float:
     """Mean free-surface height [m] of liquid particles ``pos`` on a lattice of spacing l0: the top particle
     of each lattice column plus l0/2 (the top of its cell), averaged over the columns outside ``exclude_x``
-    (as ``validation.water_level``)."""
+    (``validation.water_level`` reads it from a Simulation)."""
     if exclude_x is not None:
         pos = pos[(pos[:, 0] < exclude_x[0]) | (pos[:, 0] > exclude_x[1])]
     if pos.size == 0:

@@ -17,16 +17,23 @@ TYPE_NAMES = {FLUID: "fluid", WALL: "wall", DUMMY: "dummy", GHOST: "ghost", SOLI
 # SOLID: a particle of a rigid cylinder (two-fluid coupling model): moves, joins the PPE, counts in n
 
 
-def lattice_constants(re: float, dim: int = 2) -> tuple[float, float]:
-    """n0 and lambda (eq. 1, 3) on the full square lattice, ``re`` in units of l0 (result for l0 = 1)."""
-    k = int(math.ceil(re)) + 1
+def lattice_offsets(re: float, dim: int = 2) -> tuple[np.ndarray, np.ndarray]:
+    """The neighbours of a node of the full square lattice within ``re`` (units of l0, the node excluded):
+    (offsets (m, dim), distances (m,))."""
+    k = int(math.ceil(re))
     axes = [np.arange(-k, k + 1)] * dim
     offs = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, dim).astype(float)
     r = np.linalg.norm(offs, axis=1)
     m = (r > 0) & (r < re)
-    w = re / r[m] - 1.0
+    return offs[m], r[m]
+
+
+def lattice_constants(re: float, dim: int = 2) -> tuple[float, float]:
+    """n0 and lambda (eq. 1, 3) on the full square lattice, ``re`` in units of l0 (result for l0 = 1)."""
+    _, r = lattice_offsets(re, dim)
+    w = re / r - 1.0
     n0 = float(w.sum())
-    lam = float((w * r[m] ** 2).sum() / w.sum())
+    lam = float((w * r ** 2).sum() / w.sum())
     return n0, lam
 
 

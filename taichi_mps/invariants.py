@@ -53,6 +53,14 @@ def finite(arrays: dict) -> Check:
     return Check("finite", n == 0, float(n), 0.0, f"{n} non-finite values" + (f" ({where})" if where else ""))
 
 
+def bodies_outside(centres, width: float, top: float) -> np.ndarray:
+    """Indices of the cylinder centres (rows [x, y, ...]) outside [0, W] x [0, top] (NaN counts as outside):
+    through a side wall or the floor, or thrown above ``top``."""
+    c = np.asarray(centres, float)
+    inside = (c[:, 0] >= 0.0) & (c[:, 0] <= width) & (c[:, 1] >= 0.0) & (c[:, 1] <= top)
+    return np.flatnonzero(~inside)
+
+
 def in_domain(width: float, height: float, fluid_pos=None, l0: float = 0.0, lost: int = 0, disks=None) -> Check:
     """Fluid centres inside [-l0/2, W + l0/2] x [-l0/2, 3 H] (a centre may sit up to l0/2 past a wall face, as
     on the initial lattice) and no particle lost by the neighbour grid; cylinder centres (``disks`` rows
@@ -65,8 +73,7 @@ def in_domain(width: float, height: float, fluid_pos=None, l0: float = 0.0, lost
         out_f = int(np.count_nonzero(~((p[:, 0] >= -h) & (p[:, 0] <= width + h) & (p[:, 1] >= -h) & (p[:, 1] <= top))))
     out_c = 0
     if disks is not None and len(disks):
-        d = np.asarray(disks, float)
-        out_c = int(np.count_nonzero(~((d[:, 0] >= 0) & (d[:, 0] <= width) & (d[:, 1] >= 0) & (d[:, 1] <= top))))
+        out_c = len(bodies_outside(disks, width, top))
     n = out_f + out_c + int(lost)
     return Check("in_domain", n == 0, float(n), 0.0,
                  f"{out_f} fluid particles and {out_c} cylinders outside the tank, {int(lost)} particles lost")

@@ -102,9 +102,9 @@ def gradient_error(jitter: float, mps: dict | None = None, nx: int = 20, ny: int
 def neighbourhood(pos: np.ndarray, types: np.ndarray, l0: float, radius: float = 3.1):
     """Per particle: the neighbour count within radius l0 (non-ghost particles) and the asymmetry
     |sum_j (r_ij/r) w_ij| / n0 at that radius (w = re/r - 1), by brute force (small sets)."""
-    from .fluid.mps import _lattice_offsets
+    from .geometry import lattice_offsets
 
-    _, r0 = _lattice_offsets(radius, 2)
+    _, r0 = lattice_offsets(radius, 2)
     n0 = np.sum(radius / r0 - 1.0)
     live = types != GHOST
     P = pos[live]

@@ -24,6 +24,7 @@ from .backend import init_from_config
 from .config import CaseConfig
 from .geometry import (DUMMY, FLUID, SOLID, WALL, block_particles, expand_cylinders, gate_particles,
                        tank_particles)
+from .invariants import bodies_outside
 from .limits import VISCOUS_DT_FACTOR
 
 log = logging.getLogger("taichi_mps")
@@ -98,12 +99,17 @@ class Simulation:
         self.phase_time = {"neighbours": 0.0, "explicit": 0.0, "ppe_assembly": 0.0, "ppe_solve": 0.0,
                            "projection": 0.0, "coupling": 0.0, "dem": 0.0}
         self.timing = False
+        self.dt_limit = "time.dt_max"   # what set the last step (choose_dt): the key a divergence names
+        self._lost_before = 0           # particles the neighbour grid had lost after the last step
+        self._body_top = math.inf       # bodies above this [m] have blown up (set with the DEM)
         if case.gates:
             from .solids.gates import GateMotion
             self.gates = [GateMotion(g, l0) for g in case.gates]
         if case.solids is not None:
             from .solids.dem import DEM
             self.dem = DEM(case)
+            if self.dem.n:   # 3 x the top: the tank's or the highest body's at start
+                self._body_top = 3.0 * max(case.domain.tank.height, float(self.dem.pos.to_numpy()[:, 1].max()))
         if case.fluid is not None and case.solids is not None:
             from .config import CouplingConfig
             self.coupling_config = case.coupling or CouplingConfig()
@@ -135,7 +141,7 @@ class Simulation:
     def _build_fluid(self):
         from .fluid.mps import MPSFluid
         from .fluid.particles import ParticleSystem
-        from .fluid.ppe import make_pressure_solver, resolve_method
+        from .fluid.ppe import make_pressure_solver
 
         case = self.case
         d = case.domain
@@ -161,7 +167,6 @@ class Simulation:
                               gradient_correction=m.gradient_correction, wall_pressure=m.wall_pressure,
                               surface_detection=self._surface_detection())
         self.solver = make_pressure_solver(self.fluid, m.pressure_solver, case.backend.arch)
-        self.ppe_method = resolve_method(m.pressure_solver, case.backend.arch, self.fluid.ps.n)
         if case.backend.arch != "cpu":
             from .backend import BackendError
             self.ps.build_neighbour_list()
@@ -223,7 +228,7 @@ class Simulation:
         if self.fluid is not None:
             m = self.case.mps
             parts.append(f"{self.num_fluid} fluid, {self.num_wall} wall, {self.num_dummy} dummy particles "
-                         f"(l0 = {self.l0:g} m, {m.scheme}, PPE {self.ppe_method}"
+                         f"(l0 = {self.l0:g} m, {m.scheme}, PPE {self.solver.method}"
                          + (" from 'auto'" if m.pressure_solver.method == "auto" else "") + ")")
         if self.dem is not None:
             parts.append(f"{self.dem.num_bodies} cylinders (DEM sub-step {self.dem.dt_dem:.3g} s)")
@@ -256,8 +261,10 @@ class Simulation:
                 dt, self.dt_limit = dt_c, "time.courant"
             if self.viscous_dt < dt:
                 dt, self.dt_limit = self.viscous_dt, "viscous"
-        if self.fluid is None and self.dem is not None and self.dem.stable_dt() < dt:
-            dt, self.dt_limit = self.dem.stable_dt(), "dem"
+        if self.fluid is None and self.dem is not None:
+            dt_dem = self.dem.stable_dt()
+            if dt_dem < dt:
+                dt, self.dt_limit = dt_dem, "dem"
         if t_limit is not None:   # n equal steps to t_limit, none longer than dt (see the docstring)
             remaining = t_limit - self.t
             dt = remaining / max(1, math.ceil(remaining / dt * (1.0 - 1e-9)))
@@ -270,7 +277,7 @@ class Simulation:
         """What set the step that diverged, with its key and value: the limit to reduce."""
         tc = self.case.time
         dt = self.dt if dt is None else dt
-        lim = getattr(self, "dt_limit", "time.dt_max")
+        lim = self.dt_limit
         if self.dem is not None and self.fluid is not None and self._dem_substep_too_long(dt):
             return self.dem_hint(max(dt, self._slow_flow_dt()))   # the DEM blew up first and took the liquid along
         if lim == "time.courant":
@@ -354,7 +361,7 @@ class Simulation:
         self.last_ppe = self.solver.solve()
         t0 = self._tick("ppe_solve", t0)
         tol = self.case.mps.pressure_solver.tolerance
-        if self.last_ppe[1] > tol * (1.0 + 1e-6) and self.case.mps.pressure_solver.method != "direct":
+        if self.last_ppe[1] > tol * (1.0 + 1e-6) and self.solver.method != "direct":
             self.unconverged += 1
             if self.unconverged in (1, 10, 100) or self.unconverged % 1000 == 0:
                 log.warning("PPE not converged at t = %.6g s: residual %.2e > tolerance %.1e after %d iterations "
@@ -375,7 +382,7 @@ class Simulation:
                                      f"time.reference_speed; limit {MAX_SPEED_FACTOR:g} x: the run blew up); "
                                      f"{self.limit_hint(dt)}")
         lost = int(self.ps.lost[None])
-        burst = lost - getattr(self, "_lost_before", 0)
+        burst = lost - self._lost_before
         self._lost_before = lost
         if burst > max(LOST_BURST, LOST_BURST_SHARE * self.num_fluid):
             raise SimulationDiverged(f"diverged at t = {self.t:.6g} s: {burst} fluid particles left the domain in one "
@@ -418,12 +425,8 @@ class Simulation:
         if not self.dem.n:
             return
         vel, pos = self.dem.vel.to_numpy(), self.dem.pos.to_numpy()
-        if not hasattr(self, "_body_top"):
-            self._body_top = 3.0 * max(self.case.domain.tank.height, float(pos[:, 1].max()))
         vmax = float(np.sqrt((vel * vel).sum(1).max()))
-        W = self.case.domain.tank.width
-        out = np.nonzero(~((pos[:, 0] >= 0.0) & (pos[:, 0] <= W) & (pos[:, 1] >= 0.0)
-                           & (pos[:, 1] <= self._body_top)))[0]
+        out = bodies_outside(pos, self.case.domain.tank.width, self._body_top)
         if math.isfinite(vmax) and vmax <= MAX_SPEED and not len(out):
             return
         what = (f"cylinder {out[0]} at ({pos[out[0], 0]:.3g}, {pos[out[0], 1]:.3g}) m left the tank (through a wall "

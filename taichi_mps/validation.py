@@ -75,7 +75,8 @@ def surge_front(a: float, n: int, T_samples, mps: dict | None = None, threads: i
     return (np.array(Z), sim) if return_sim else np.array(Z)
 
 
-def still_column(mps: dict | None = None, width: float = 0.1, T: float = 3.0, t_settle: float = 1.0) -> dict:
+def still_column(mps: dict | None = None, width: float = 0.1, T: float = 3.0, t_settle: float = 1.0,
+                 backend: dict | None = None) -> dict:
     """Still column H = 0.1 m, l0 = 5 mm (20 rows), sampled every step over [t_settle, T] (every step: the
     HS pressure alternates from step to step). Returns the floor row's pressure against rho g (H - y)
     (``mean``: time mean of the ratio; ``noise``: mean spatial scatter of the ratio along the floor), the
@@ -83,11 +84,14 @@ def still_column(mps: dict | None = None, width: float = 0.1, T: float = 3.0, t_
     over the steps, averaged over the floor particles, in units of rho g H, and ``row_bias``: the time-mean
     pressure of the floor fluid row and the two wall rows below it (x inside the tank) against the
     hydrostatic line rho g (h - y) through the column's own surface h (mean over lattice columns of the
-    top particle's y + l0/2), minus 1."""
+    top particle's y + l0/2), minus 1; ``ppe_iterations`` (mean over all steps) and ``unconverged_steps``.
+    ``backend``: the case's backend section (precision, threads)."""
+    from .analysis import free_surface_level
     from .simulation import Simulation
 
     H, l0 = 0.1, 0.005
-    sim = Simulation(case_from_dict({"domain": {"tank": {"width": width, "height": 0.12}, "particle_spacing": l0},
+    sim = Simulation(case_from_dict({"backend": dict(backend or {}),
+                                     "domain": {"tank": {"width": width, "height": 0.12}, "particle_spacing": l0},
                                      "fluid": {"blocks": [{"x": [0.0, width], "y": [0.0, H]}]},
                                      "mps": dict(mps or {}), "time": {"end": T}}))
     rho_g = sim.case.fluid.density * math.hypot(*sim.case.gravity)
@@ -97,11 +101,13 @@ def still_column(mps: dict | None = None, width: float = 0.1, T: float = 3.0, t_
     row_p = {k: [] for k in rows}
     row_h = {k: [] for k in rows}
     floor_ids = None
+    its = []
     while sim.t < T - 1e-12:
         sim.step(T)
+        its.append(sim.last_ppe[0])
         if sim.t > t_settle:
-            pos = sim.ps.pos.to_numpy()
-            p = sim.ps.pressure.to_numpy()
+            pos = sim.ps.pos.to_numpy().astype(np.float64)
+            p = sim.ps.pressure.to_numpy().astype(np.float64)
             bottom = (types == FLUID) & (pos[:, 1] < l0)
             r = p[bottom] / (rho_g * (H - pos[bottom, 1]))
             ratios.append(r.mean())
@@ -110,9 +116,7 @@ def still_column(mps: dict | None = None, width: float = 0.1, T: float = 3.0, t_
             if floor_ids is None:
                 floor_ids = np.flatnonzero(bottom)
             floor_p.append(p[floor_ids] / (rho_g * H))
-            fl = pos[types == FLUID]
-            cols = np.round(fl[:, 0] / l0 - 0.5).astype(int)
-            h = float(np.mean([fl[cols == c, 1].max() for c in np.unique(cols)]) + 0.5 * l0)
+            h = free_surface_level(pos[types == FLUID], l0)
             inside = (pos[:, 0] > 0.0) & (pos[:, 0] < width)
             for k, (tp, y0, y1) in rows.items():
                 sel = inside & (types == tp) & (pos[:, 1] >= y0) & (pos[:, 1] < y1)
@@ -120,7 +124,8 @@ def still_column(mps: dict | None = None, width: float = 0.1, T: float = 3.0, t_
                 row_h[k].append(rho_g * np.mean(h - pos[sel, 1]))
     return {"mean": float(np.mean(ratios)), "noise": float(np.mean(noise)), "kinetic": float(np.mean(kinetic)),
             "step_std": float(np.mean(np.std(np.array(floor_p), axis=0))),
-            "row_bias": {k: float(np.mean(row_p[k]) / np.mean(row_h[k]) - 1.0) for k in rows}}
+            "row_bias": {k: float(np.mean(row_p[k]) / np.mean(row_h[k]) - 1.0) for k in rows},
+            "ppe_iterations": float(np.mean(its)), "unconverged_steps": sim.unconverged}
 
 
 def rms_rel(Z, Zref) -> float:
@@ -166,12 +171,10 @@ def relax(sim, t_hold: float, damping: float = 0.1):
 def water_level(sim, exclude_x: tuple[float, float] | None = None) -> float:
     """Mean free-surface height [m]: the top liquid particle of each lattice column plus l0/2 (the top of its
     cell), averaged over the columns outside ``exclude_x``."""
+    from .analysis import free_surface_level
+
     st = sim.ps.state_numpy()
-    pos = st["pos"][st["type"] == FLUID]
-    if exclude_x is not None:
-        pos = pos[(pos[:, 0] < exclude_x[0]) | (pos[:, 0] > exclude_x[1])]
-    cols = np.round(pos[:, 0] / sim.l0 - 0.5).astype(int)
-    return float(np.mean([pos[cols == c, 1].max() for c in np.unique(cols)]) + 0.5 * sim.l0)
+    return free_surface_level(st["pos"][st["type"] == FLUID], sim.l0, exclude_x)
 
 
 def neutral_cylinder(model: str, D_over_l0: float = 5.0, t_hold: float = 0.3, T: float = 1.0, threads: int = 2,

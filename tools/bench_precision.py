@@ -13,12 +13,10 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import os
 import sys
 from pathlib import Path
 
-import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
@@ -26,33 +24,13 @@ os.environ.setdefault("TI_SKIP_VERSION_CHECK", "ON")
 
 
 def column(precision: str, tolerance: float, width: float, T: float, threads: int) -> dict:
-    from taichi_mps.config import case_from_dict
-    from taichi_mps.geometry import FLUID
-    from taichi_mps.simulation import Simulation
+    from taichi_mps.validation import still_column
 
-    H, l0 = 0.1, 0.005
-    sim = Simulation(case_from_dict({
-        "backend": {"precision": precision, "threads": threads},
-        "domain": {"tank": {"width": width, "height": 0.12}, "particle_spacing": l0},
-        "fluid": {"blocks": [{"x": [0.0, width], "y": [0.0, H]}]},
-        "mps": {"pressure_solver": {"tolerance": tolerance}}, "time": {"end": T}}))
-    rho_g = sim.case.fluid.density * math.hypot(*sim.case.gravity)
-    ratios, noise, kinetic, its = [], [], [], []
-    while sim.t < T - 1e-12:
-        sim.step(T)
-        its.append(sim.last_ppe[0])
-        if sim.t > 1.0:
-            pos = sim.ps.pos.to_numpy().astype(np.float64)
-            p = sim.ps.pressure.to_numpy().astype(np.float64)
-            bottom = (sim.ps.type.to_numpy() == FLUID) & (pos[:, 1] < l0)
-            r = p[bottom] / (rho_g * (H - pos[bottom, 1]))
-            ratios.append(r.mean())
-            noise.append(r.std())
-            kinetic.append(sim.fluid_diagnostics()["kinetic_energy"])
+    r = still_column({"pressure_solver": {"tolerance": tolerance}}, width=width, T=T,
+                     backend={"precision": precision, "threads": threads})
     return {"precision": precision, "tolerance": tolerance, "width": width, "T": T,
-            "hydrostatic_error": float(np.mean(ratios)) - 1.0, "noise": float(np.mean(noise)),
-            "kinetic": float(np.mean(kinetic)), "ppe_iterations": float(np.mean(its)),
-            "unconverged_steps": sim.unconverged}
+            "hydrostatic_error": r["mean"] - 1.0, "noise": r["noise"], "kinetic": r["kinetic"],
+            "ppe_iterations": r["ppe_iterations"], "unconverged_steps": r["unconverged_steps"]}
 
 
 def main():

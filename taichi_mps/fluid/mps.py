@@ -39,7 +39,7 @@ Choices (documented in the README):
 import numpy as np
 import taichi as ti
 
-from ..geometry import DUMMY, FLUID, GHOST, SOLID, WALL, lattice_constants
+from ..geometry import DUMMY, FLUID, GHOST, SOLID, WALL, lattice_constants, lattice_offsets
 from .particles import ParticleSystem
 
 COUNT_FRACTION = 0.85        # surface_detection 'count': sparse below this share of the lattice's neighbours
@@ -55,32 +55,23 @@ def weight(r, re):
     return w
 
 
-def _lattice_offsets(radius: float, d: int):
-    m = int(np.ceil(radius))
-    axes = [np.arange(-m, m + 1)] * d
-    offs = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, d).astype(float)
-    r = np.linalg.norm(offs, axis=1)
-    keep = (r > 0) & (r < radius)
-    return offs[keep], r[keep]
-
-
 def hs_lattice_factor(radius: float, d: int = 2) -> float:
     """kappa = sum_j (re/r_j) / (d n0) on the full lattice: the HS rate -sum (re/r^3) r.u_ij equals
     kappa n0 div(u) for a linear field there (1.4175 at re = 2.1 l0, d = 2), not n0 div(u)."""
-    _, r = _lattice_offsets(radius, d)
+    _, r = lattice_offsets(radius, d)
     n0 = np.sum(radius / r - 1.0)
     return float(np.sum(radius / r) / (d * n0))
 
 
 def lattice_count(radius: float, d: int = 2) -> int:
     """Neighbours within ``radius`` (units of l0) on the full lattice (28 at 3.1 l0, d = 2)."""
-    return int(len(_lattice_offsets(radius, d)[1]))
+    return int(len(lattice_offsets(radius, d)[1]))
 
 
 def flat_surface_asymmetry(radius: float, d: int = 2) -> float:
     """|sum_j (r_ij/r) w_ij| / n0 at re = ``radius`` for the top row of a half lattice (a flat free
     surface): the reference of the asymmetry surface test."""
-    offs, r = _lattice_offsets(radius, d)
+    offs, r = lattice_offsets(radius, d)
     w = radius / r - 1.0
     n0 = w.sum()
     below = offs[:, -1] <= 0

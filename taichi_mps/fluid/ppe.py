@@ -507,14 +507,16 @@ def resolve_method(cfg, arch: str, num_particles: int) -> str:
 
 
 def make_pressure_solver(fluid, cfg, arch: str = "cpu"):
+    """The solver of ``cfg.method`` ('auto' resolved); its ``method`` attribute names the one chosen."""
     method = resolve_method(cfg, arch, fluid.ps.n)
+    if method in ("amg", "direct") and arch != "cpu":
+        raise ValueError(f"mps.pressure_solver.method: '{method}' runs on the CPU backend only; use 'pcg'")
     if method == "amg":
-        if arch != "cpu":
-            raise ValueError("mps.pressure_solver.method: 'amg' runs on the CPU backend only; use 'pcg'")
-        return AMGSolver(fluid, cfg.tolerance, cfg.max_iterations, cfg.warm_start, cfg.amg_rebuild_every)
-    if method == "direct":
-        if arch != "cpu":
-            raise ValueError("mps.pressure_solver.method: 'direct' runs on the CPU backend only; use 'pcg'")
-        return DirectSolver(fluid, cfg.tolerance)
-    return PCGSolver(fluid, cfg.tolerance, cfg.max_iterations, cfg.warm_start, serial=(arch == "cpu"),
-                     preconditioner=cfg.preconditioner)
+        solver = AMGSolver(fluid, cfg.tolerance, cfg.max_iterations, cfg.warm_start, cfg.amg_rebuild_every)
+    elif method == "direct":
+        solver = DirectSolver(fluid, cfg.tolerance)
+    else:
+        solver = PCGSolver(fluid, cfg.tolerance, cfg.max_iterations, cfg.warm_start, serial=(arch == "cpu"),
+                           preconditioner=cfg.preconditioner)
+    solver.method = method
+    return solver
