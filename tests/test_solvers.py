@@ -65,3 +65,54 @@ def test_amg_without_pyamg_is_refused_with_what_to_install(monkeypatch):
     with pytest.raises(ConfigError) as exc:
         case_from_dict(small_case(pressure_solver={"method": "amg"}))
     assert "mps.pressure_solver.method" in str(exc.value) and ".[amg]" in str(exc.value)
+
+
+def test_eisenstat_form_gives_the_textbook_mic_pcg():
+    """MIC(0)-PCG in Eisenstat's form (what runs on the CPU) and in the textbook form (product with A and two
+    triangular sweeps per iteration) are the same method in exact arithmetic: on the PPE of a still column
+    (tolerance 1e-10) they need the same iterations (Eisenstat's may run one more: its true-residual test
+    runs only when the split residual says the tolerance is reached) and give the sparse Cholesky pressure
+    to 1e-7 relative. With max_iterations = 5 the solve stops short, and the residual it reports is the true
+    |b - A p| / |b| (checked against the row products), not the split residual."""
+    from taichi_mps.fluid.ppe import DirectSolver, PCGSolver
+    from taichi_mps.simulation import Simulation
+
+    init_taichi("cpu", "f64", 2)
+    sim = Simulation(case_from_dict(small_case(pressure_solver={"method": "pcg", "tolerance": 1e-10})))
+    assert sim.solver.eisenstat
+    sim.step()
+    p0 = sim.ps.pressure.to_numpy()
+    textbook = PCGSolver(sim.fluid, 1e-10, 2000, warm_start=False, eisenstat=False)
+    eisenstat = PCGSolver(sim.fluid, 1e-10, 2000, warm_start=False, eisenstat=True)
+    it_t, res_t = textbook.solve()
+    p_t = sim.ps.pressure.to_numpy()
+    it_e, res_e = eisenstat.solve()
+    p_e = sim.ps.pressure.to_numpy()
+    assert it_t > 10 and it_e in (it_t, it_t + 1)
+    assert res_t <= 1e-10 and res_e <= 1e-10 and eisenstat.true_residual_checks >= 1
+    DirectSolver(sim.fluid).solve()
+    ref = sim.ps.pressure.to_numpy()
+    for p in (p_t, p_e):
+        assert np.abs(p - ref).max() < 1e-7 * np.abs(ref).max()
+    short = PCGSolver(sim.fluid, 1e-10, 5, warm_start=False, eisenstat=True)
+    it_s, res_s = short.solve()
+    f = sim.fluid
+    rows = f.in_system.to_numpy().astype(bool)
+    b = f.source.to_numpy()[rows]
+    r = b - _row_products(sim)[rows]
+    assert it_s == 5 and res_s > 1e-6
+    assert abs(res_s - np.linalg.norm(r) / np.linalg.norm(b)) < 1e-6 * res_s
+    sim.ps.pressure.from_numpy(p0)
+
+
+def _row_products(sim):
+    """(A p)_i for the current pressure, in numpy from the assembled rows (diag, coeff, neighbours)."""
+    ps, f = sim.ps, sim.fluid
+    p = ps.pressure.to_numpy()
+    nb, cnt = ps.neighbours.to_numpy(), ps.neighbour_count.to_numpy()
+    coeff, diag = f.coeff.to_numpy(), f.diag.to_numpy()
+    out = diag * p
+    for i in range(ps.n):
+        k = cnt[i]
+        out[i] -= np.dot(coeff[i, :k], p[nb[i, :k]])
+    return out

@@ -3,6 +3,8 @@
 
     python tools/ppe_study.py --sizes 5000 9000 20000            # table + out/ppe_study.json
     python tools/ppe_study.py --sizes 9000 --amg                 # add pyamg smoothed-aggregation PCG
+    python tools/ppe_study.py --forms --sizes 5000 9000 20000 --warmup 30 --systems 5   # MIC(0): textbook
+                                                                 # form against Eisenstat's (what runs)
 
 Runs the dam break of cases/dam_break.yaml (CMPS-HS, PCG to 1e-8, 1 thread) for ``--warmup`` steps, then
 captures the PPE system A p = b of the next ``--systems`` steps exactly as the Taichi solver receives it
@@ -323,6 +325,53 @@ def race(spacing: float, warmup: int, steps: int, repeats: int = 3, ages=(1, 5),
     return sim, {k: float(np.mean([r[k] for r in rows if k in r])) for k in keys}
 
 
+def race_forms(spacing: float, warmup: int, steps: int, repeats: int = 5, scheme="cmps-hs"):
+    """Same process, same systems: MIC(0)-PCG in the textbook form (matrix product + two triangular sweeps
+    per iteration) against Eisenstat's form (two sweeps, no product; what runs), each timed ``repeats``
+    times interleaved from the same warm start; minimum kept. Also the largest pressure difference."""
+    from taichi_mps.config import load_case
+    from taichi_mps.fluid.ppe import PCGSolver
+    from taichi_mps.simulation import Simulation
+
+    case = load_case(ROOT / "cases" / "dam_break.yaml",
+                     [f"domain.particle_spacing={spacing}", f"mps.scheme={scheme}", "backend.threads=1"])
+    sim = Simulation(case)
+    for _ in range(warmup):
+        sim.step()
+    cfg = case.mps.pressure_solver
+    forms = {"textbook": PCGSolver(sim.fluid, cfg.tolerance, cfg.max_iterations, True, eisenstat=False),
+             "eisenstat": PCGSolver(sim.fluid, cfg.tolerance, cfg.max_iterations, True, eisenstat=True)}
+    ps = sim.ps
+    orig = sim.solver.solve
+    rows = []
+
+    def wrapped():
+        x0 = ps.pressure.to_numpy()
+        rec = {k: [] for k in forms}
+        out = {}
+        for _ in range(repeats):
+            for name, solver in forms.items():
+                ps.pressure.from_numpy(x0)
+                t0 = time.perf_counter()
+                it, res = solver.solve()
+                rec[name].append(time.perf_counter() - t0)
+                out[name] = (it, res, ps.pressure.to_numpy())
+        p_ref = out["textbook"][2]
+        row = {f"{k}_ms": min(v) * 1e3 for k, v in rec.items()}
+        row.update({f"{k}_iterations": out[k][0] for k in forms})
+        row["eisenstat_checks"] = forms["eisenstat"].true_residual_checks
+        row["max_dp_over_p"] = float(np.abs(out["eisenstat"][2] - p_ref).max() / max(np.abs(p_ref).max(), 1e-300))
+        ps.pressure.from_numpy(x0)
+        rows.append(row)
+        return orig()
+
+    sim.solver.solve = wrapped
+    for _ in range(steps):
+        sim.step()
+    sim.solver.solve = orig
+    return sim, {k: float(np.mean([r[k] for r in rows])) for k in rows[-1]}
+
+
 class _null:
     def __enter__(self):
         return self
@@ -343,10 +392,27 @@ def main():
                     "(large N: the numpy MIC sweeps are slow)")
     ap.add_argument("--race", action="store_true", help="time MIC(0)-PCG against AMGSolver on the same "
                     "systems in one process (set-up, solve, hierarchy reuse), --systems steps after --warmup")
+    ap.add_argument("--forms", action="store_true", help="time MIC(0)-PCG in the textbook form against "
+                    "Eisenstat's form (what runs) on the same systems, --systems steps after --warmup")
+    ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--json", default=str(ROOT / "out" / "ppe_study.json"))
     args = ap.parse_args()
     import taichi as ti  # noqa: F401
     allrows = {}
+    if args.forms:
+        print(f"{'N':>7} {'rows':>7} {'it':>6} {'it Eis.':>7} {'checks':>6} {'textbook ms':>11} {'Eisenstat ms':>12} "
+              f"{'speed-up':>8} {'max dp/p':>9}", flush=True)
+        for size in args.sizes:
+            sim, r = race_forms(spacing_for(size), args.warmup, args.systems, args.repeats, scheme=args.scheme)
+            r["particles"], r["rows"] = sim.ps.n, int(sim.fluid.in_system.to_numpy().sum())
+            allrows[str(size)] = r
+            print(f"{r['particles']:>7} {r['rows']:>7} {r['textbook_iterations']:>6.1f} {r['eisenstat_iterations']:>7.1f} "
+                  f"{r['eisenstat_checks']:>6.1f} {r['textbook_ms']:>11.2f} {r['eisenstat_ms']:>12.2f} "
+                  f"{r['textbook_ms'] / r['eisenstat_ms']:>8.2f} {r['max_dp_over_p']:>9.1e}", flush=True)
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(json.dumps(allrows, indent=2))
+        print(f"wrote {args.json}")
+        return
     if args.race:
         print(f"{'N':>7} {'rows':>7} {'MIC it':>6} {'MIC ms':>8} {'AMG it':>6} {'xfer ms':>8} {'setup ms':>8} "
               f"{'AMG ms':>8} {'reuse1 it':>9} {'reuse1 ms':>9} {'reuse5 it':>9} {'reuse5 ms':>9}", flush=True)

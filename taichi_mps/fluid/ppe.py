@@ -4,7 +4,9 @@ A is symmetric positive definite on the rows in the system: A_ii = diag_i, A_ij 
 k-th neighbour j. Rows outside the system hold p = 0.
 
 * ``pcg``: conjugate gradients on persistent fields, preconditioned with MIC(0) on the CPU (Jacobi on GPUs
-  or on request), warm-started from the last pressure. On the CPU the whole solve is one kernel with serial loops: at the sizes we run, a kernel
+  or on request), warm-started from the last pressure. MIC(0) runs in Eisenstat's form (``_solve_eisenstat``:
+  two triangular sweeps per iteration and no product with A; 1.24-1.29x faster per solve at 5k-20k
+  particles, same iterations +1, ``tools/ppe_study.py --forms``). On the CPU the whole solve is one kernel with serial loops: at the sizes we run, a kernel
   launch with a parallel loop (~100 us) costs more than a full matrix-vector product on one core, and the
   fixed summation order makes the result bit-reproducible. On GPUs each iteration is a few parallel
   kernels (``ti.static`` switch, compiled only there).
@@ -34,7 +36,7 @@ class PCGSolver:
     """
 
     def __init__(self, fluid, tolerance: float, max_iterations: int, warm_start: bool = True,
-                 serial: bool = True, preconditioner: str = "mic", mic_tau: float = 0.97):
+                 serial: bool = True, preconditioner: str = "mic", mic_tau: float = 0.97, eisenstat: bool = True):
         self.f = fluid
         self.ps = fluid.ps
         n = self.ps.n
@@ -49,15 +51,20 @@ class PCGSolver:
         self.scalars = ti.field(float, 4)   # rz, |b|^2, |r|^2, pAp (parallel variant)
         self.mic = preconditioner == "mic" and serial   # MIC(0) sweeps are sequential: serial path only
         self.mic_tau = float(mic_tau)
+        self.eisenstat = bool(eisenstat) and self.mic    # MIC(0)-PCG in Eisenstat's form (_solve_eisenstat)
+        self.true_residual_checks = 0                    # Eisenstat form: |b - A p| evaluations in the last solve
         if serial:
             nnz = n * self.ps.max_neighbours
             self.x = ti.field(float, n)
             self.b = ti.field(float, n)
             self.d = ti.field(float, n)        # A_qq
             self.pdiag = ti.field(float, n)    # preconditioner diagonal
+            self.pinv = ti.field(float, n)     # 1 / pdiag: a multiply, not a divide, on the sweeps' critical path
             self.upper_sum = ti.field(float, n)
             self.row_start = ti.field(ti.i32, n + 1)
             self.row_mid = ti.field(ti.i32, n)   # first entry after the diagonal
+            if self.eisenstat:
+                self.t = ti.field(float, n)      # (P + L^T)^-1 p^: the search direction in x
             self.col = ti.field(ti.i32, nnz)
             self.val = ti.field(float, nnz)      # A_qc (negative off-diagonals)
         self.iterations = 0
@@ -130,10 +137,11 @@ class PCGSolver:
             for e in range(self.row_start[q], self.row_mid[q]):
                 a = self.val[e]
                 c = self.col[e]
-                d -= a / self.pdiag[c] * (a + self.mic_tau * (self.upper_sum[c] - a))
+                d -= a * self.pinv[c] * (a + self.mic_tau * (self.upper_sum[c] - a))
             if d < 0.25 * self.d[q]:
                 d = self.d[q]
             self.pdiag[q] = d
+            self.pinv[q] = 1.0 / d
 
     @ti.func
     def precondition(self, m):
@@ -143,13 +151,13 @@ class PCGSolver:
                 y = self.r[q]
                 for e in range(self.row_start[q], self.row_mid[q]):
                     y -= self.val[e] * self.z[self.col[e]]
-                self.z[q] = y / self.pdiag[q]
+                self.z[q] = y * self.pinv[q]
             for qq in range(m):
                 q = m - 1 - qq
                 s = 0.0
                 for e in range(self.row_mid[q], self.row_start[q + 1]):
                     s += self.val[e] * self.z[self.col[e]]
-                self.z[q] -= s / self.pdiag[q]
+                self.z[q] -= s * self.pinv[q]
         else:
             for q in range(m):
                 self.z[q] = self.r[q] / self.d[q]
@@ -204,6 +212,121 @@ class PCGSolver:
             self.scalars[1] = res
         return ti.Vector([self.scalars[0], self.scalars[1]])
 
+    # Eisenstat's form of MIC(0)-PCG ------------------------------------------------------------------
+    @ti.func
+    def forward_solve(self, rhs: ti.template(), out: ti.template(), m):
+        """out = (P + L)^-1 rhs (P = pdiag, L the strict lower part of A); in place allowed."""
+        for q in range(m):
+            y = rhs[q]
+            for e in range(self.row_start[q], self.row_mid[q]):
+                y -= self.val[e] * out[self.col[e]]
+            out[q] = y * self.pinv[q]
+
+    @ti.func
+    def backward_solve(self, rhs: ti.template(), out: ti.template(), m):
+        """out = (P + L^T)^-1 rhs; in place allowed."""
+        for qq in range(m):
+            q = m - 1 - qq
+            y = rhs[q]
+            for e in range(self.row_mid[q], self.row_start[q + 1]):
+                y -= self.val[e] * out[self.col[e]]
+            out[q] = y * self.pinv[q]
+
+    @ti.func
+    def lower_product_norm(self, v: ti.template(), m) -> float:
+        """|(P + L) v|^2: the true residual |b - A x|^2 from the split residual v = (P + L)^-1 (b - A x)."""
+        s = 0.0
+        for q in range(m):
+            y = self.pdiag[q] * v[q]
+            for e in range(self.row_start[q], self.row_mid[q]):
+                y += self.val[e] * v[self.col[e]]
+            s += y * y
+        return s
+
+    @ti.kernel
+    def _solve_eisenstat(self, tol: float, max_it: ti.i32, warm: ti.i32) -> ti.types.vector(3, float):
+        """MIC(0)-PCG as CG on the split system (Eisenstat 1981, SIAM J. Sci. Stat. Comput. 2, 1-4).
+
+        With A = L + D + L^T and M = (P + L) P^-1 (P + L^T), PCG with M is CG, preconditioned by P, on
+        A^ = (P + L)^-1 A (P + L^T)^-1 = (P + L^T)^-1 + (P + L)^-1 [I + (D - 2P)(P + L^T)^-1], so one product
+        A^ v costs one backward and one forward sweep, t = (P + L^T)^-1 v, A^ v = t + (P + L)^-1 (v + (D - 2P) t),
+        and no product with A: each iteration reads the matrix once instead of twice. Same iterates as
+        ``_solve_serial`` in exact arithmetic. The split residual r^ = (P + L)^-1 r is what the recursion
+        updates; |r| = |(P + L) r^| is evaluated only when |r^| times the last measured ratio |r| / |r^| says
+        the tolerance is reached, so the stopping test stays |b - A p| <= tol |b| (at most a few
+        half-sweeps per solve; the solve may run an iteration past the first one that meets it)."""
+        ti.loop_config(serialize=True)
+        for _ in range(1):
+            m = self.ps.num_ordered[None]
+            self.gather_ordered_system(warm)
+            self.factor_mic(m)
+            self.matvec(self.x, self.Ap, m)
+            bb = 0.0
+            rr = 0.0
+            for q in range(m):
+                self.r[q] = self.b[q] - self.Ap[q]
+                bb += self.b[q] * self.b[q]
+                rr += self.r[q] * self.r[q]
+            it = 0
+            checks = 0
+            done = 0
+            if rr > tol * tol * bb and bb > 0.0:
+                self.forward_solve(self.r, self.r, m)          # r^ = (P + L)^-1 r
+                rz = 0.0
+                hh = 0.0
+                for q in range(m):
+                    self.z[q] = self.pdiag[q] * self.r[q]
+                    self.p[q] = 0.0
+                    rz += self.r[q] * self.z[q]
+                    hh += self.r[q] * self.r[q]
+                ratio2 = rr / hh                                 # (|r| / |r^|)^2, updated at every check
+                beta = 0.0
+                for k in range(max_it):
+                    for qq in range(m):                          # p^ = z + beta p^ and t = (P + L^T)^-1 p^
+                        q = m - 1 - qq
+                        pq_ = self.z[q] + beta * self.p[q]
+                        self.p[q] = pq_
+                        y = pq_
+                        for e in range(self.row_mid[q], self.row_start[q + 1]):
+                            y -= self.val[e] * self.t[self.col[e]]
+                        self.t[q] = y * self.pinv[q]
+                    pq = 0.0
+                    for q in range(m):                           # s = (P + L)^-1 (p^ + (D - 2P) t), in Ap
+                        y = self.p[q] + (self.d[q] - 2.0 * self.pdiag[q]) * self.t[q]
+                        for e in range(self.row_start[q], self.row_mid[q]):
+                            y -= self.val[e] * self.Ap[self.col[e]]
+                        self.Ap[q] = y * self.pinv[q]
+                        pq += self.p[q] * (self.t[q] + self.Ap[q])
+                    alpha = rz / pq
+                    rz_new = 0.0
+                    hh = 0.0
+                    for q in range(m):                           # x += alpha t: t is the direction in x
+                        self.x[q] += alpha * self.t[q]
+                        self.r[q] -= alpha * (self.t[q] + self.Ap[q])
+                        self.z[q] = self.pdiag[q] * self.r[q]
+                        rz_new += self.r[q] * self.z[q]
+                        hh += self.r[q] * self.r[q]
+                    it = k + 1
+                    if ratio2 * hh <= tol * tol * bb:
+                        rr = self.lower_product_norm(self.r, m)
+                        checks += 1
+                        if rr <= tol * tol * bb:
+                            done = 1
+                            break
+                        ratio2 = rr / hh
+                    beta = rz_new / rz
+                    rz = rz_new
+                if not done:                                     # stopped at max_it: the true residual
+                    rr = self.lower_product_norm(self.r, m)
+            self.scatter_solution()
+            res = 0.0
+            if bb > 0.0:
+                res = ti.sqrt(rr / bb)
+            self.scalars[0] = ti.cast(it, float)
+            self.scalars[1] = res
+            self.scalars[2] = ti.cast(checks, float)
+        return ti.Vector([self.scalars[0], self.scalars[1], self.scalars[2]])
+
     # parallel variant (GPU): one reduction per kernel, atomics are fine there ----------------------
     @ti.kernel
     def _par_init(self, warm: ti.i32):
@@ -252,7 +375,11 @@ class PCGSolver:
         tol = self.tolerance
         if self.serial:
             self.ps.build_elimination_order()
-            it, res = self._solve_serial(tol, self.max_iterations, int(self.warm_start))
+            if self.eisenstat:
+                it, res, checks = self._solve_eisenstat(tol, self.max_iterations, int(self.warm_start))
+                self.true_residual_checks = int(checks)
+            else:
+                it, res = self._solve_serial(tol, self.max_iterations, int(self.warm_start))
             self.iterations, self.residual = int(it), float(res)
         else:
             self._par_init(int(self.warm_start))
