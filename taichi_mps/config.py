@@ -90,6 +90,8 @@ class PressureSolverConfig:
     max_iterations: int = _num(2000, ge=1)
     warm_start: bool = True
     preconditioner: Literal["mic", "jacobi"] = "mic"
+    mic_tau: float = _num(0.995, ge=0.0, le=1.0, doc="MIC(0) modification: share of the dropped fill moved "
+                          "onto the diagonal (0: IC(0))")
     amg_rebuild_every: int = _num(5, ge=1, doc="amg: steps between rebuilds of the multigrid hierarchy")
 
 

@@ -5,6 +5,8 @@
     python tools/ppe_study.py --sizes 9000 --amg                 # add pyamg smoothed-aggregation PCG
     python tools/ppe_study.py --forms --sizes 5000 9000 20000 --warmup 30 --systems 5   # MIC(0): textbook
                                                                  # form against Eisenstat's (what runs)
+    python tools/ppe_study.py --taus 0.97 0.99 0.995 0.998 --sizes 5000 9000 20000 40000 --warmup 20 --systems 15
+    python tools/ppe_study.py --taus 0.97 0.995 --case cases/dam_break_cylinders.yaml --set coupling.model=two_fluid
 
 Runs the dam break of cases/dam_break.yaml (CMPS-HS, PCG to 1e-8, 1 thread) for ``--warmup`` steps, then
 captures the PPE system A p = b of the next ``--systems`` steps exactly as the Taichi solver receives it
@@ -109,7 +111,7 @@ def reduced(s):
     return A, s["b"][idx], s["x0"][idx], idx
 
 
-def mic0(A, tau=0.97):
+def mic0(A, tau=0.995):
     """MIC(0) of ptr ppe.PCGSolver.factor_mic: returns (L strict lower CSR, pdiag)."""
     import scipy.sparse as sp
     A = A.tocsr()
@@ -372,6 +374,40 @@ def race_forms(spacing: float, warmup: int, steps: int, repeats: int = 5, scheme
     return sim, {k: float(np.mean([r[k] for r in rows])) for k in rows[-1]}
 
 
+def tau_scan(case_path, overrides, warmup: int, steps: int, taus):
+    """Mean and largest MIC(0)-PCG iteration counts for each modification parameter tau on the same systems:
+    ``steps`` steps after ``warmup`` of the case, each system solved from the same warm start by one solver per
+    tau (the run goes on with the configured one)."""
+    from taichi_mps.config import load_case
+    from taichi_mps.fluid.ppe import PCGSolver
+    from taichi_mps.simulation import Simulation
+
+    case = load_case(case_path, list(overrides))
+    sim = Simulation(case)
+    cfg = case.mps.pressure_solver
+    solvers = {t: PCGSolver(sim.fluid, cfg.tolerance, cfg.max_iterations, True, mic_tau=t) for t in taus}
+    hist = {t: [] for t in taus}
+    ps = sim.ps
+    orig = sim.solver.solve
+    counting = [False]
+
+    def wrapped():
+        if counting[0]:
+            x0 = ps.pressure.to_numpy()
+            for t, solver in solvers.items():
+                ps.pressure.from_numpy(x0)
+                it, res = solver.solve()
+                hist[t].append(it if res <= cfg.tolerance * (1 + 1e-6) else float("inf"))
+            ps.pressure.from_numpy(x0)
+        return orig()
+
+    sim.solver.solve = wrapped
+    for k in range(warmup + steps):
+        counting[0] = k >= warmup
+        sim.step()
+    return sim, {str(t): {"mean": float(np.mean(v)), "max": float(np.max(v))} for t, v in hist.items()}
+
+
 class _null:
     def __enter__(self):
         return self
@@ -395,10 +431,30 @@ def main():
     ap.add_argument("--forms", action="store_true", help="time MIC(0)-PCG in the textbook form against "
                     "Eisenstat's form (what runs) on the same systems, --systems steps after --warmup")
     ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--taus", type=float, nargs="+", help="MIC(0) iterations against the modification parameter "
+                    "tau on --systems steps after --warmup of --case (default the dam break at each --sizes)")
+    ap.add_argument("--case", help="--taus: a case file instead of the dam break (its own resolution)")
+    ap.add_argument("--set", nargs="*", default=[], help="--taus: overrides for --case, key=value")
     ap.add_argument("--json", default=str(ROOT / "out" / "ppe_study.json"))
     args = ap.parse_args()
     import taichi as ti  # noqa: F401
     allrows = {}
+    if args.taus:
+        runs = ([(args.case, list(args.set))] if args.case else
+                [(ROOT / "cases" / "dam_break.yaml", [f"domain.particle_spacing={spacing_for(n)}",
+                                                       f"mps.scheme={args.scheme}", "backend.threads=1"])
+                 for n in args.sizes])
+        print(f"{'case':>40} {'N':>7} " + " ".join(f"{'tau ' + str(t):>14}" for t in args.taus), flush=True)
+        for path, sets in runs:
+            sim, r = tau_scan(path, sets, args.warmup, args.systems, args.taus)
+            name = f"{Path(path).stem} {' '.join(sets)}"[:40]
+            allrows[f"{name} {sim.ps.n}"] = {"particles": sim.ps.n, "iterations": r}
+            print(f"{name:>40} {sim.ps.n:>7} " + " ".join(f"{r[str(t)]['mean']:>8.1f} ({r[str(t)]['max']:>3.0f})"
+                                                       for t in args.taus), flush=True)
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(json.dumps(allrows, indent=2))
+        print(f"wrote {args.json}")
+        return
     if args.forms:
         print(f"{'N':>7} {'rows':>7} {'it':>6} {'it Eis.':>7} {'checks':>6} {'textbook ms':>11} {'Eisenstat ms':>12} "
               f"{'speed-up':>8} {'max dp/p':>9}", flush=True)

@@ -36,7 +36,7 @@ class PCGSolver:
     """
 
     def __init__(self, fluid, tolerance: float, max_iterations: int, warm_start: bool = True,
-                 serial: bool = True, preconditioner: str = "mic", mic_tau: float = 0.97, eisenstat: bool = True):
+                 serial: bool = True, preconditioner: str = "mic", mic_tau: float = 0.995, eisenstat: bool = True):
         self.f = fluid
         self.ps = fluid.ps
         n = self.ps.n
@@ -644,6 +644,6 @@ def make_pressure_solver(fluid, cfg, arch: str = "cpu"):
         solver = DirectSolver(fluid, cfg.tolerance)
     else:
         solver = PCGSolver(fluid, cfg.tolerance, cfg.max_iterations, cfg.warm_start, serial=(arch == "cpu"),
-                           preconditioner=cfg.preconditioner)
+                           preconditioner=cfg.preconditioner, mic_tau=cfg.mic_tau)
     solver.method = method
     return solver
