@@ -85,7 +85,7 @@ class FluidConfig:
 
 @dataclass(frozen=True)
 class PressureSolverConfig:
-    method: Literal["pcg", "direct", "amg", "auto"] = "auto"   # auto: amg from 50k particles on the CPU when pyamg is installed (the extra "amg"), else pcg
+    method: Literal["pcg", "direct", "amg", "auto"] = "auto"   # auto: amg from 160k particles on the CPU when pyamg is installed (the extra "amg"), else pcg
     tolerance: float = _num(1.0e-8, gt=0.0, lt=1.0, doc="relative residual |b-Ax|/|b|")
     max_iterations: int = _num(2000, ge=1)
     warm_start: bool = True

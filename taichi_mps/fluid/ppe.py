@@ -14,8 +14,8 @@ k-th neighbour j. Rows outside the system hold p = 0.
 * ``amg``: CG preconditioned with one V(1,1)-cycle of smoothed-aggregation algebraic multigrid (pyamg,
   Vanek, Mandel & Brezina 1996) on the host; the hierarchy is rebuilt every ``amg_rebuild_every`` steps and
   used as a fixed SPD preconditioner in between. Optional extra ``amg`` (pyamg, scipy).
-* ``auto``: ``amg`` from ``AMG_MIN_PARTICLES`` particles up when pyamg is installed and the arch is the
-  CPU, else ``pcg`` (the threshold comes from tools/ppe_study.py, README "Performance").
+* ``auto``: ``amg`` from ``AMG_MIN_PARTICLES`` (160k) particles up when pyamg is installed and the arch is
+  the CPU, else ``pcg`` (the threshold comes from tools/ppe_study.py --race, README "Performance").
 
 Convergence test: |b - A p| <= tolerance |b| (2-norms over the rows in the system).
 """
@@ -464,10 +464,11 @@ def amg_available() -> bool:
 
 
 # Smallest system (particles) from which AMG-PCG beats MIC(0)-PCG per step (tools/ppe_study.py --race, 1 thread,
-# same systems in one process, hierarchy rebuilt every 5 steps): AMG loses 2-3x up to 9k and 1.8x at 20k, is
-# even at 40k (291 against 276 ms), wins 1.9x at 80k and 3.2x at 150k, its iterations staying at ~17 while
-# MIC(0)'s grow ~N^0.45 (README, "Performance").
-AMG_MIN_PARTICLES = 50_000
+# same systems in one process, hierarchy rebuilt every 5 steps; MIC(0) in Eisenstat's form, tau = 0.995): MIC(0)
+# wins 2.7x at 20k, 1.8x at 40k, 1.45x at 80k and 1.1x at 150k (545 against 600 ms); AMG wins 1.85x at 300k (1.77 against
+# 3.26 s), where its iterations stay at ~16 and MIC(0)'s reach 132 while its sweeps leave the caches (README,
+# "Performance").
+AMG_MIN_PARTICLES = 160_000
 
 
 @ti.data_oriented
