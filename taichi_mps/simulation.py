@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import logging
 import math
+import os
 import time as _time
 
 import numpy as np
@@ -33,6 +34,7 @@ log = logging.getLogger("taichi_mps")
 MAX_SPEED = 1.0e3   # [m/s] a liquid particle or a body faster than this: the run diverged
 MAX_SPEED_FACTOR = 50.0   # a liquid particle faster than this x the reference speed (free fall from the top) too
 LOST_BURST, LOST_BURST_SHARE = 10, 0.01   # more fluid particles than both lost in one step: the run diverged
+GPU_PATHS_ENV = "TAICHI_MPS_GPU_PATHS"   # "1": run the GPU code paths on any arch (tests, benchmarks)
 
 
 class SimulationDiverged(RuntimeError):
@@ -73,11 +75,20 @@ class Simulation:
     """Owns the components of one case and the simulated clock.
 
     ``step()`` advances one time step; ``run()`` in :mod:`taichi_mps.runner` adds output and checkpoints.
+
+    ``gpu_paths``: the GPU code paths (parallel counting sorts for the neighbour and DEM grids, the parallel
+    PCG, the parallel DEM sub-step kernel, the per-step checks gathered into one status read). None: on
+    GPUs, or on any arch when the environment variable TAICHI_MPS_GPU_PATHS is 1 (how the tests and
+    tools/bench.py run them on the CPU); a test may pass True.
     """
 
-    def __init__(self, case: CaseConfig):
+    def __init__(self, case: CaseConfig, gpu_paths: bool | None = None):
         self.case = case
         self.backend = init_from_config(case.backend)
+        if gpu_paths is None:
+            gpu_paths = case.backend.arch != "cpu" or os.environ.get(GPU_PATHS_ENV, "") == "1"
+        self.gpu_paths = bool(gpu_paths)
+        self.status = None   # StepStatus on the GPU path
         self.t = 0.0
         self.steps = 0
         self.dt = case.time.dt_max
@@ -107,7 +118,7 @@ class Simulation:
             self.gates = [GateMotion(g, l0) for g in case.gates]
         if case.solids is not None:
             from .solids.dem import DEM
-            self.dem = DEM(case)
+            self.dem = DEM(case, **({"mode": "parallel", "parallel_sort": True} if self.gpu_paths else {}))
             if self.dem.n:   # 3 x the top: the tank's or the highest body's at start
                 self._body_top = 3.0 * max(case.domain.tank.height, float(self.dem.pos.to_numpy()[:, 1].max()))
         if case.fluid is not None and case.solids is not None:
@@ -119,6 +130,9 @@ class Simulation:
                          "(set coupling.model to two_fluid, overlap_single or overlap_mixed)", self.coupling_model)
         if case.fluid is not None:
             self._build_fluid()
+        if self.gpu_paths:
+            from .status import StepStatus
+            self.status = StepStatus(self.ps, self.fluid, self.dem, case.domain.tank.width, self._body_top)
         self.notes = self._step_limit_notes()   # logged by the runner once its log is set up
 
     def _step_limit_notes(self) -> list[str]:
@@ -156,7 +170,8 @@ class Simulation:
         top = max([d.tank.height] + [g.height for g in case.gates])
         hi = (d.tank.width + (layers + 1) * l0, 3.0 * top + (layers + 1) * l0)  # room for run-up jets
         m = case.mps
-        self.ps = ParticleSystem(positions, types, lo, hi, search_radius=m.radius_laplacian * l0, l0=l0)
+        self.ps = ParticleSystem(positions, types, lo, hi, search_radius=m.radius_laplacian * l0, l0=l0,
+                                 parallel_sort=self.gpu_paths)
         self.fluid = MPSFluid(self.ps, density=case.fluid.density, viscosity=case.fluid.kinematic_viscosity,
                               gravity=case.gravity, scheme=m.scheme, radius_gradient=m.radius_gradient,
                               radius_laplacian=m.radius_laplacian, surface_threshold=m.surface_threshold,
@@ -166,7 +181,7 @@ class Simulation:
                               hs_kappa=m.hs_kappa, source_correction=m.source_correction,
                               gradient_correction=m.gradient_correction, wall_pressure=m.wall_pressure,
                               surface_detection=self._surface_detection())
-        self.solver = make_pressure_solver(self.fluid, m.pressure_solver, case.backend.arch)
+        self.solver = make_pressure_solver(self.fluid, m.pressure_solver, case.backend.arch, parallel=self.gpu_paths)
         if case.backend.arch != "cpu":
             from .backend import BackendError
             self.ps.build_neighbour_list()
@@ -343,14 +358,17 @@ class Simulation:
                 self.fluid.set_wall_motion(a, b, *state)
 
     def fluid_step(self, dt: float):
+        """Steps 1-5 of the module doc. The CPU path checks for a blow-up as it goes; the GPU path
+        (``self.status``) leaves the figures on the device for the one read in ``step``."""
         ps, fluid = self.ps, self.fluid
+        check = self.status is None
         t0 = _time.perf_counter() if self.timing else 0.0
-        ps.build_neighbour_list()
+        ps.build_neighbour_list(check)
         t0 = self._tick("neighbours", t0)
         self._update_gates(self.t, dt)
         fluid.predict(dt)
         t0 = self._tick("explicit", t0)
-        ps.build_neighbour_list()
+        ps.build_neighbour_list(check)
         t0 = self._tick("neighbours", t0)
         if self.coupling is not None:
             t0 = self._coupling_hook(self.coupling.after_predict, dt, t0)
@@ -368,10 +386,17 @@ class Simulation:
                             "(%d such steps so far; raise mps.pressure_solver.max_iterations)",
                             self.t, self.last_ppe[1], tol, self.last_ppe[0], self.unconverged)
         fluid.correct(dt)
-        self.max_speed = math.sqrt(fluid.max_speed_sq[None])
+        if check:
+            self.max_speed = math.sqrt(fluid.max_speed_sq[None])
         t0 = self._tick("projection", t0)
         if self.coupling is not None:
             self._coupling_hook(self.coupling.body_forces, dt, t0)
+        if check:
+            self._check_fluid(dt, int(self.ps.lost[None]))
+
+    def _check_fluid(self, dt: float, lost: int):
+        """Stop rules of the liquid: speed (absolute and against the reference speed), a burst of lost
+        particles (``lost``: the count after this step)."""
         if not math.isfinite(self.max_speed) or self.max_speed > MAX_SPEED:
             raise SimulationDiverged(f"diverged at t = {self.t:.6g} s: fluid speed {self.max_speed:.3g} m/s (above "
                                      f"{MAX_SPEED:g} m/s or not a number: the run blew up); {self.limit_hint(dt)}")
@@ -381,7 +406,6 @@ class Simulation:
                                      f"{self.max_speed / u_ref:.0f} x the reference speed {u_ref:.3g} m/s (sqrt(2 g H) or "
                                      f"time.reference_speed; limit {MAX_SPEED_FACTOR:g} x: the run blew up); "
                                      f"{self.limit_hint(dt)}")
-        lost = int(self.ps.lost[None])
         burst = lost - self._lost_before
         self._lost_before = lost
         if burst > max(LOST_BURST, LOST_BURST_SHARE * self.num_fluid):
@@ -408,10 +432,13 @@ class Simulation:
         if self.dem is not None:
             t0 = _time.perf_counter() if self.timing else 0.0
             self.dem.advance(self.t, dt)
-            self._check_bodies(dt)
+            if self.status is None:
+                self._check_bodies(dt)
             t0 = self._tick("dem", t0)
             if self.coupling is not None:
                 self._coupling_hook(self.coupling.after_dem, dt, t0)
+        if self.status is not None:
+            self._check_status(dt)
         self.dt = dt
         self.t += dt
         self.steps += 1
@@ -429,6 +456,26 @@ class Simulation:
         out = bodies_outside(pos, self.case.domain.tank.width, self._body_top)
         if math.isfinite(vmax) and vmax <= MAX_SPEED and not len(out):
             return
+        self._bodies_diverged(dt, vmax, out, pos)
+
+    def _check_status(self, dt: float):
+        """The GPU path's stop checks from one status read, in the CPU path's order and words: neighbour
+        overflow, liquid speed, lost particles, then the bodies."""
+        from .status import BODY_OUT, BODY_SPEED_SQ, FLUID_SPEED_SQ, LOST, OVERFLOW
+        v = self.status.read()
+        if self.fluid is not None:
+            if v[OVERFLOW]:
+                self.ps.raise_overflow()
+            self.max_speed = math.sqrt(v[FLUID_SPEED_SQ])
+            self._check_fluid(dt, int(v[LOST]))
+        if self.status.dem is not None:
+            vmax = math.sqrt(v[BODY_SPEED_SQ])
+            if math.isfinite(vmax) and vmax <= MAX_SPEED and v[BODY_OUT] >= self.dem.n:
+                return
+            pos = self.dem.pos.to_numpy()   # a blow-up: the message names the body
+            self._bodies_diverged(dt, vmax, bodies_outside(pos, self.case.domain.tank.width, self._body_top), pos)
+
+    def _bodies_diverged(self, dt: float, vmax: float, out, pos):
         what = (f"cylinder {out[0]} at ({pos[out[0], 0]:.3g}, {pos[out[0], 1]:.3g}) m left the tank (through a wall "
                 f"or the floor, or above {self._body_top:.3g} m)" if len(out)
                 else f"cylinder speed {vmax:.3g} m/s (above {MAX_SPEED:g} m/s)")

@@ -4,6 +4,11 @@ The neighbour list is rebuilt by a counting sort every step. Cells are filled in
 order and scanned in a fixed order, so each particle's neighbour list (and every sum over it) is
 the same from run to run at any thread count: no float atomics touch the state, which is what
 makes ``--restart`` bit-for-bit.
+
+Two sorts give the same result to the bit (tests/test_gpu_paths.py): a serial counting sort (CPU: one
+core beats the launches of a parallel one at our sizes) and a parallel one for GPUs (atomic counts, a
+blocked prefix sum, atomic scatter, then an insertion sort of each cell by particle index), chosen once
+at construction (``parallel_sort``, a ``ti.static`` switch).
 """
 
 import math
@@ -12,6 +17,7 @@ import numpy as np
 import taichi as ti
 
 from ..geometry import DUMMY, FLUID, GHOST, WALL  # noqa: F401  (re-exported for kernels)
+from ..sorting import parallel_counting_sort, scan_blocks
 
 
 class NeighbourOverflow(RuntimeError):
@@ -28,8 +34,11 @@ class ParticleSystem:
     """
 
     def __init__(self, positions: np.ndarray, types: np.ndarray, box_lo, box_hi, search_radius: float,
-                 l0: float):
+                 l0: float, parallel_sort: bool | None = None):
         n, dim = positions.shape
+        if parallel_sort is None:   # by arch: serial on the CPU, parallel on GPUs
+            parallel_sort = ti.lang.impl.current_cfg().arch not in (ti.x64, ti.arm64)
+        self.parallel_sort = bool(parallel_sort)
         self.n, self.dim, self.l0 = n, dim, l0
         self.search_radius = float(search_radius)
         self.box_lo = np.asarray(box_lo, float)
@@ -62,7 +71,8 @@ class ParticleSystem:
         self.order = ti.field(ti.i32, n)         # particle indices in elimination order
         self.order_rank = ti.field(ti.i32, n)    # position of each particle in that order (-1: ghost)
         self.num_ordered = ti.field(ti.i32, ())
-        self.overflow = ti.field(ti.i32, ())
+        self.scan_block = ti.field(ti.i32, scan_blocks(max(self.num_cells, self.num_order_cells)))  # parallel sort
+        self.overflow = ti.field(ti.i32, ())   # sticky: set by the list build, a run stops when it is read set
         self.lost = ti.field(ti.i32, ())  # particles that left the grid box, now GHOST
 
         self.pos.from_numpy(np.ascontiguousarray(positions))
@@ -96,8 +106,17 @@ class ParticleSystem:
     @ti.func
     def sort_by_key(self, key: ti.template(), num_keys: ti.template(), count: ti.template(),
                     start: ti.template(), out: ti.template()):
-        """Counting sort of the particles with key >= 0 into ``out`` (serial loops: within a key the
-        particles keep their index order, so the result never depends on the thread count)."""
+        """Counting sort of the particles with key >= 0 into ``out``: within a key the particles are in
+        index order, so the result never depends on the thread count (serial or parallel, same bits)."""
+        if ti.static(self.parallel_sort):
+            parallel_counting_sort(self.n, key, num_keys, count, start, out, self.scan_block)
+        else:
+            self.sort_by_key_serial(key, num_keys, count, start, out)
+
+    @ti.func
+    def sort_by_key_serial(self, key: ti.template(), num_keys: ti.template(), count: ti.template(),
+                           start: ti.template(), out: ti.template()):
+        """Serial counting sort (CPU): the particles are visited in index order."""
         for c in range(num_keys):
             count[c] = 0
         start[0] = 0
@@ -132,7 +151,6 @@ class ParticleSystem:
                     self.pressure[i] = 0.0
                     self.lost[None] += 1
         self.sort_by_key(self.cell_of, self.num_cells, self.cell_count, self.cell_start, self.cell_particles)
-        self.overflow[None] = 0
         for i in range(self.n):
             cnt = 0
             if self.cell_of[i] >= 0:
@@ -174,12 +192,17 @@ class ParticleSystem:
         for q in range(self.num_ordered[None]):
             self.order_rank[self.order[q]] = q
 
-    def build_neighbour_list(self):
+    def build_neighbour_list(self, check: bool = True):
+        """Cell lists and neighbour lists at the current positions. ``check``: read the overflow flag now
+        and raise (one host read); the GPU path leaves it set (sticky) for the step's status read."""
         self._counting_sort()
-        if self.overflow[None]:
-            raise NeighbourOverflow(
-                f"a particle has more than {self.max_neighbours} neighbours within {self.search_radius:.3g} m: "
-                "the particles are clustering (the solution is blowing up)")
+        if check and self.overflow[None]:
+            self.raise_overflow()
+
+    def raise_overflow(self):
+        raise NeighbourOverflow(
+            f"a particle has more than {self.max_neighbours} neighbours within {self.search_radius:.3g} m: "
+            "the particles are clustering (the solution is blowing up)")
 
     def verify_neighbour_list(self, sample: int = 256, seed: int = 0) -> int:
         """Brute-force check of the neighbour counts of ``sample`` particles; returns how many differ.

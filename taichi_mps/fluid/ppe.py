@@ -3,11 +3,12 @@
 A is symmetric positive definite on the rows in the system: A_ii = diag_i, A_ij = -coeff[i, k] for the
 k-th neighbour j. Rows outside the system hold p = 0.
 
-* ``pcg``: conjugate gradients on persistent fields, preconditioned with MIC(0) on the CPU (Jacobi on GPUs
-  or on request), warm-started from the last pressure. On the CPU the whole solve is one kernel with serial loops: at the sizes we run, a kernel
+* ``pcg``: conjugate gradients on persistent fields, preconditioned with MIC(0) on the CPU (Jacobi on request),
+  warm-started from the last pressure. On the CPU the whole solve is one kernel with serial loops: at the sizes we run, a kernel
   launch with a parallel loop (~100 us) costs more than a full matrix-vector product on one core, and the
-  fixed summation order makes the result bit-reproducible. On GPUs each iteration is a few parallel
-  kernels (``ti.static`` switch, compiled only there).
+  fixed summation order makes the result bit-reproducible. On GPUs (the parallel path, ``serial=False``) each
+  iteration is one kernel of parallel loops, preconditioned with a multicolour SSOR (symmetric Gauss-Seidel) sweep
+  on the search-cell grid (the parallel stand-in for MIC(0); Jacobi on request).
 * ``direct``: Taichi's sparse Cholesky (Eigen LLT) on a freshly built matrix; the reference solution.
 * ``amg``: CG preconditioned with one V(1,1)-cycle of smoothed-aggregation algebraic multigrid (pyamg,
   Vanek, Mandel & Brezina 1996) on the host; the hierarchy is rebuilt every ``amg_rebuild_every`` steps and
@@ -21,6 +22,11 @@ Convergence test: |b - A p| <= tolerance |b| (2-norms over the rows in the syste
 import numpy as np
 import taichi as ti
 
+ITERATIONS, DONE = 4, 5   # slots of PCGSolver.scalars on the parallel path
+# over-relaxation of the parallel path's multicolour SSOR sweeps: PCG iterations to 1e-8 on the dam break
+# (tools/ppe_study.py-style capture, one system after 30 steps, 9003 particles): Jacobi 187, omega = 1.0: 91,
+# 1.2: 82, 1.4: 80, 1.6: 87 (MIC(0) on the serial path: 37); at 3940 particles 113 / 55 / 50 / 49 / 53 (24)
+SGS_OMEGA = 1.4
 
 @ti.data_oriented
 class PCGSolver:
@@ -30,11 +36,26 @@ class PCGSolver:
     l0-sized cells, rows of cells bottom to top: neighbours sit close in memory and the order is
     spatially coherent), split per row into the entries before and after the diagonal. CG vectors are in that
     order; MIC(0) sweeps run over the split rows without index lookups.
-    Parallel path (GPU): Jacobi-preconditioned CG on the particle-indexed fields.
+    Parallel path (GPU): CG on the particle-indexed fields, preconditioned with
+
+    * ``preconditioner='mic'`` (the default): one symmetric SOR sweep (SSOR, omega = SGS_OMEGA,
+      M = (D/w + L) (D/w)^-1 (D/w + U) up to a factor, Saad, "Iterative methods for sparse linear systems",
+      2nd ed., sec. 10.2; omega = 1 is symmetric Gauss-Seidel) in a
+      multicolour block order: the search cells are coloured by the parity of their indices (4 colours in 2D,
+      8 in 3D); two cells of one colour are at least one cell (= the search radius) apart, so no PPE row of
+      one couples to a row of the other, and all cells of a colour are swept in parallel, the particles of a
+      cell in list order (forward: colours 0 .. 2^d - 1; backward: the exact reverse). That is Gauss-Seidel in
+      one fixed global order, so M is symmetric positive definite and CG stays CG;
+    * ``preconditioner='jacobi'``: z = r / A_ii.
+
+    Each iteration is one kernel; a device-side flag (``scalars[DONE]``) turns the iterations after
+    convergence into no-ops, so the host launches a batch (the last solve's count + 2, then 8 at a time)
+    and reads the scalars once per batch: usually one host read per solve.
     """
 
     def __init__(self, fluid, tolerance: float, max_iterations: int, warm_start: bool = True,
-                 serial: bool = True, preconditioner: str = "mic", mic_tau: float = 0.97):
+                 serial: bool = True, preconditioner: str = "mic", mic_tau: float = 0.97,
+                 sgs_omega: float = SGS_OMEGA):
         self.f = fluid
         self.ps = fluid.ps
         n = self.ps.n
@@ -46,9 +67,18 @@ class PCGSolver:
         self.z = ti.field(float, n)
         self.p = ti.field(float, n)
         self.Ap = ti.field(float, n)
-        self.scalars = ti.field(float, 4)   # rz, |b|^2, |r|^2, pAp (parallel variant)
+        self.scalars = ti.field(float, 6)   # rz, |b|^2, |r|^2, pAp, iterations, done (parallel variant)
         self.mic = preconditioner == "mic" and serial   # MIC(0) sweeps are sequential: serial path only
+        self.sgs = preconditioner == "mic" and not serial   # its parallel counterpart: multicolour SGS
+        self.preconditioner = "mic" if self.mic else "multicolour-sgs" if self.sgs else "jacobi"
         self.mic_tau = float(mic_tau)
+        self.sgs_omega = float(sgs_omega)
+        g = self.ps.grid_shape   # multicolour SGS: (parity, cells per axis, cells) of each colour
+        self.colours = []
+        for colour in range(2 ** self.ps.dim):
+            par = [(colour >> d) & 1 for d in range(self.ps.dim)]
+            half = [(g[d] - par[d] + 1) // 2 for d in range(self.ps.dim)]
+            self.colours.append((par, half, int(np.prod(half))))
         if serial:
             nnz = n * self.ps.max_neighbours
             self.x = ti.field(float, n)
@@ -204,49 +234,137 @@ class PCGSolver:
             self.scalars[1] = res
         return ti.Vector([self.scalars[0], self.scalars[1]])
 
-    # parallel variant (GPU): one reduction per kernel, atomics are fine there ----------------------
+    # parallel variant (GPU) ----------------------------------------------------------------------
+    @ti.func
+    def _par_precondition(self):
+        """z = M^-1 r on the particle-indexed fields (rows outside the system: z = 0, as r = 0 there)."""
+        done = self.scalars[DONE]
+        if ti.static(self.sgs):
+            for i in range(self.ps.n):
+                if done == 0.0:
+                    self.z[i] = 0.0
+            for colour in ti.static(range(2 ** self.ps.dim)):   # forward sweep
+                self._sgs_sweep(colour, True, done)
+            for colour in ti.static(list(reversed(range(2 ** self.ps.dim)))):   # backward: the reverse order
+                self._sgs_sweep(colour, False, done)
+        else:
+            for i in range(self.ps.n):
+                if done == 0.0:
+                    z = 0.0
+                    if self.f.in_system[i]:
+                        z = self.r[i] / self.f.diag[i]
+                    self.z[i] = z
+
+    @ti.func
+    def _sgs_sweep(self, colour: ti.template(), forward: ti.template(), done):
+        """Gauss-Seidel over the cells of one colour (parallel over cells, serial in a cell):
+        z_i = (r_i + sum_k coeff_ik z_j) / A_ii with the current z (A_ij = -coeff_ik)."""
+        dim = ti.static(self.ps.dim)
+        par = ti.static(self.colours[colour][0])   # index parity of this colour's cells
+        half = ti.static(self.colours[colour][1])  # their number along each axis
+        for t in range(self.colours[colour][2]):
+            rem = t
+            k = 0
+            stride = 1
+            for d in ti.static(range(dim)):   # t -> cell (2 t_d + parity_d), flattened as ParticleSystem.flat
+                k += (2 * (rem % half[d]) + par[d]) * stride
+                rem //= half[d]
+                stride *= self.ps.grid_shape[d]
+            if done == 0.0:
+                a, b = self.ps.cell_start[k], self.ps.cell_start[k + 1]
+                for qq in range(b - a):
+                    q = a + qq
+                    if ti.static(not forward):
+                        q = b - 1 - qq
+                    i = self.ps.cell_particles[q]
+                    if self.f.in_system[i]:
+                        s = self.r[i]
+                        for e in range(self.ps.neighbour_count[i]):
+                            s += self.f.coeff[i, e] * self.z[self.ps.neighbours[i, e]]
+                        if ti.static(self.sgs_omega == 1.0):
+                            self.z[i] = s / self.f.diag[i]
+                        else:
+                            self.z[i] = (1.0 - self.sgs_omega) * self.z[i] + self.sgs_omega * s / self.f.diag[i]
+
     @ti.kernel
-    def _par_init(self, warm: ti.i32):
+    def _par_init(self, warm: ti.i32, tol: float):
         x = ti.static(self.ps.pressure)
+        for k in range(6):
+            self.scalars[k] = 0.0
         for i in range(self.ps.n):
             if not self.f.in_system[i] or not warm:
                 x[i] = 0.0
-        for k in range(4):
-            self.scalars[k] = 0.0
         for i in range(self.ps.n):
             r = 0.0
             if self.f.in_system[i]:
                 r = self.f.source[i] - self.f.ppe_row_product(i, x)
                 self.scalars[1] += self.f.source[i] ** 2
             self.r[i] = r
-            self.z[i] = r / self.f.diag[i]
-            self.p[i] = self.z[i]
-            self.scalars[0] += r * self.z[i]
             self.scalars[2] += r * r
+        self._par_precondition()
+        for i in range(self.ps.n):
+            self.p[i] = self.z[i]
+            self.scalars[0] += self.r[i] * self.z[i]
+        if self.scalars[1] <= 0.0 or self.scalars[2] <= tol * tol * self.scalars[1]:
+            self.scalars[DONE] = 1.0
 
     @ti.kernel
-    def _par_iterate(self):
+    def _par_iterate(self, tol: float):
+        """One PCG iteration; a no-op once scalars[DONE] is set (the test is the serial path's)."""
         x = ti.static(self.ps.pressure)
-        self.scalars[3] = 0.0
+        done = self.scalars[DONE]
+        if done == 0.0:
+            self.scalars[3] = 0.0
         for i in range(self.ps.n):
-            s = 0.0
-            if self.f.in_system[i]:
-                s = self.f.ppe_row_product(i, self.p)
-            self.Ap[i] = s
-            self.scalars[3] += self.p[i] * s
-        alpha = self.scalars[0] / self.scalars[3]
+            if done == 0.0:
+                s = 0.0
+                if self.f.in_system[i]:
+                    s = self.f.ppe_row_product(i, self.p)
+                self.Ap[i] = s
+                self.scalars[3] += self.p[i] * s
+        alpha = 0.0
+        if done == 0.0:
+            alpha = self.scalars[0] / self.scalars[3]
+            self.scalars[2] = 0.0
+        for i in range(self.ps.n):
+            if done == 0.0:
+                x[i] += alpha * self.p[i]
+                self.r[i] -= alpha * self.Ap[i]
+                self.scalars[2] += self.r[i] * self.r[i]
+        if done == 0.0:
+            self.scalars[ITERATIONS] += 1.0
+            if self.scalars[2] <= tol * tol * self.scalars[1]:
+                self.scalars[DONE] = 1.0
+        self._par_precondition()   # reads the flag again: skipped after convergence
+        done = self.scalars[DONE]
         rz_old = self.scalars[0]
-        self.scalars[0] = 0.0
-        self.scalars[2] = 0.0
+        if done == 0.0:
+            self.scalars[0] = 0.0
         for i in range(self.ps.n):
-            x[i] += alpha * self.p[i]
-            self.r[i] -= alpha * self.Ap[i]
-            self.z[i] = self.r[i] / self.f.diag[i]
-            self.scalars[2] += self.r[i] * self.r[i]
-            self.scalars[0] += self.r[i] * self.z[i]
-        beta = self.scalars[0] / rz_old
+            if done == 0.0:
+                self.scalars[0] += self.r[i] * self.z[i]
+        beta = 0.0
+        if done == 0.0:
+            beta = self.scalars[0] / rz_old
         for i in range(self.ps.n):
-            self.p[i] = self.z[i] + beta * self.p[i]
+            if done == 0.0:
+                self.p[i] = self.z[i] + beta * self.p[i]
+
+    def _solve_parallel(self, tol: float):
+        self._par_init(int(self.warm_start), tol)
+        batch = self.iterations + 2   # the warm-started count changes little from step to step
+        launched = 0
+        while True:
+            k = min(batch, self.max_iterations - launched)
+            for _ in range(k):
+                self._par_iterate(tol)
+            launched += k
+            s = self.scalars.to_numpy()   # the one host read of a solve that converges within the batch
+            if s[DONE] or launched >= self.max_iterations:
+                break
+            batch = 8
+        it, bb, rr = int(s[ITERATIONS]), s[1], s[2]
+        return it, (float(np.sqrt(rr / bb)) if bb > 0 else 0.0)
 
     def solve(self) -> tuple[int, float]:
         tol = self.tolerance
@@ -255,18 +373,7 @@ class PCGSolver:
             it, res = self._solve_serial(tol, self.max_iterations, int(self.warm_start))
             self.iterations, self.residual = int(it), float(res)
         else:
-            self._par_init(int(self.warm_start))
-            s = self.scalars.to_numpy()
-            it = 0
-            bb = s[1]
-            rr = s[2]
-            while bb > 0 and rr > tol * tol * bb and it < self.max_iterations:
-                for _ in range(8):   # check convergence every few iterations to limit host syncs
-                    self._par_iterate()
-                    it += 1
-                rr = self.scalars[2]
-            self.iterations = it
-            self.residual = float(np.sqrt(rr / bb)) if bb > 0 else 0.0
+            self.iterations, self.residual = self._solve_parallel(tol)
         return self.iterations, self.residual
 
 
@@ -506,9 +613,11 @@ def resolve_method(cfg, arch: str, num_particles: int) -> str:
     return "pcg"
 
 
-def make_pressure_solver(fluid, cfg, arch: str = "cpu"):
-    """The solver of ``cfg.method`` ('auto' resolved); its ``method`` attribute names the one chosen."""
-    method = resolve_method(cfg, arch, fluid.ps.n)
+def make_pressure_solver(fluid, cfg, arch: str = "cpu", parallel: bool | None = None):
+    """The solver of ``cfg.method`` ('auto' resolved); its ``method`` attribute names the one chosen.
+    ``parallel``: the PCG's parallel (GPU) path; None = by arch (tests force it on the CPU)."""
+    parallel = arch != "cpu" if parallel is None else parallel
+    method = resolve_method(cfg, "cuda" if parallel else arch, fluid.ps.n)
     if method in ("amg", "direct") and arch != "cpu":
         raise ValueError(f"mps.pressure_solver.method: '{method}' runs on the CPU backend only; use 'pcg'")
     if method == "amg":
@@ -516,7 +625,7 @@ def make_pressure_solver(fluid, cfg, arch: str = "cpu"):
     elif method == "direct":
         solver = DirectSolver(fluid, cfg.tolerance)
     else:
-        solver = PCGSolver(fluid, cfg.tolerance, cfg.max_iterations, cfg.warm_start, serial=(arch == "cpu"),
+        solver = PCGSolver(fluid, cfg.tolerance, cfg.max_iterations, cfg.warm_start, serial=not parallel,
                            preconditioner=cfg.preconditioner)
     solver.method = method
     return solver

@@ -52,6 +52,7 @@ import taichi as ti
 
 from .gates import GateMotion, gate_kinematics
 from ..geometry import expand_cylinders
+from ..sorting import parallel_counting_sort, scan_blocks
 
 BIG = 1.0e30                 # "infinite" extent of the tank walls
 FUSED_MAX_BODIES = 1500      # CPU: fuse all sub-steps into one serial kernel below this many bodies
@@ -87,7 +88,7 @@ class DEM:
     they are held constant over ``advance``'s sub-steps.
     """
 
-    def __init__(self, case, mode: str = "auto"):
+    def __init__(self, case, mode: str = "auto", parallel_sort: bool | None = None):
         s = case.solids
         if s is None:
             raise ValueError("DEM needs a case with a 'solids' section")
@@ -128,6 +129,11 @@ class DEM:
         if mode not in ("fused", "parallel"):
             raise ValueError(f"DEM mode must be 'auto', 'fused' or 'parallel', got {mode!r}")
         self.mode = mode
+        # broad-phase grid: the serial counting sort on the CPU and in the fused kernel, the parallel one
+        # (same cell lists, taichi_mps.sorting) on GPUs or on request in parallel mode
+        if parallel_sort is None:
+            parallel_sort = not (cfg.arch in (ti.x64, ti.arm64))
+        self.parallel_sort = bool(parallel_sort) and mode == "parallel"
 
         # cell grid (indices are clamped, so bodies above the tank or outside it stay correct)
         self.cell = CELL_FACTOR * self.r_max
@@ -191,7 +197,8 @@ class DEM:
         # broad phase
         self.cell_of = ti.field(ti.i32, n)
         self.cell_count = ti.field(ti.i32, self.ncell)
-        self.cell_start = ti.field(ti.i32, self.ncell)
+        self.cell_start = ti.field(ti.i32, self.ncell + 1)
+        self.scan_block = ti.field(ti.i32, scan_blocks(self.ncell))
         self.cell_fill = ti.field(ti.i32, self.ncell)
         self.sorted_ids = ti.field(ti.i32, n)
 
@@ -206,7 +213,18 @@ class DEM:
 
     @ti.func
     def _build_grid(self):
-        """Counting sort of bodies into cells, serial in body order: within a cell ids ascend (deterministic)."""
+        """Counting sort of bodies into cells: within a cell ids ascend (deterministic). Serial in body order,
+        or the parallel sort of taichi_mps.sorting (same lists) with ``parallel_sort``."""
+        if ti.static(self.parallel_sort):
+            for i in range(self.n):
+                self.cell_of[i] = self._cell_id(self.pos[i])
+            parallel_counting_sort(self.n, self.cell_of, self.ncell, self.cell_count, self.cell_start,
+                                   self.sorted_ids, self.scan_block)
+        else:
+            self._build_grid_serial()
+
+    @ti.func
+    def _build_grid_serial(self):
         for _ in range(1):
             for c in range(self.ncell):
                 self.cell_count[c] = 0
