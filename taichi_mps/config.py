@@ -89,7 +89,7 @@ class PressureSolverConfig:
     tolerance: float = _num(1.0e-8, gt=0.0, lt=1.0, doc="relative residual |b-Ax|/|b|")
     max_iterations: int = _num(2000, ge=1)
     warm_start: bool = True
-    preconditioner: Literal["mic", "jacobi"] = "mic"
+    preconditioner: Literal["mic", "jacobi"] = "mic"   # mic: MIC(0) on the CPU path, multicolour SSOR on the GPU path
     amg_rebuild_every: int = _num(5, ge=1, doc="amg: steps between rebuilds of the multigrid hierarchy")
 
 

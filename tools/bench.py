@@ -8,12 +8,15 @@
     python tools/bench.py --coupled            # Zhang dam break with cylinders: each coupling model and
                                                # the same water without cylinders, at l0 = 2.5 and 1.25 mm
     python tools/bench.py --sizes 9000 --schemes cmps-hs --solvers pcg --profile   # + tasks per step by kernel
+    python tools/bench.py --sizes 9000 --schemes cmps-hs --solvers pcg --gpu-paths --profile   # the GPU code
+                                               # paths on this arch (Simulation gpu_paths, TAICHI_MPS_GPU_PATHS=1)
     python tools/bench.py --sizes 80000 --solvers pcg amg --schemes cmps-hs        # AMG against MIC(0)-PCG
     python tools/bench.py --precisions f64 f32 --tolerance 1e-6 --repeat 2         # separate processes
     python tools/bench.py --precision-race --sizes 9000 --repeat 6 --tolerance 1e-6   # f64/f32 in one process
 
 Every row also gives kernel launches per step (by kernel in the JSON; Python field reads such as
-``field[None]`` go through Taichi's accessors and are not counted), ``init_s`` (building the Simulation) and
+``field[None]`` go through Taichi's accessors and are not counted there), host reads per step (``host_reads``:
+``field[None]``, ``field[i]`` and ``to_numpy`` from Python, each a device sync on a GPU), ``init_s`` (building the Simulation) and
 ``first_step_s`` (the first step: compiling or loading every kernel) apart from the stepping.
 
 Each configuration runs in its own process (clean peak memory, no JIT cache effects between runs):
@@ -83,6 +86,26 @@ class LaunchCounter:
         return {k: v / steps for k, v in sorted(self.counts.items(), key=lambda kv: -kv[1])}
 
 
+class HostReads:
+    """Counts Python-side reads of Taichi fields (``field[None]``, ``field[i]``, ``to_numpy``) while ``active``:
+    each one waits for the device on a GPU."""
+
+    def __init__(self):
+        from taichi.lang.field import ScalarField
+        from taichi.lang.matrix import MatrixField
+        self.n = 0
+        self.active = False
+        for cls in (ScalarField, MatrixField):
+            for name in ("to_numpy", "__getitem__"):
+                orig = getattr(cls, name)
+
+                def wrapped(*a, _orig=orig, **k):
+                    if self.active:
+                        self.n += 1
+                    return _orig(*a, **k)
+                setattr(cls, name, wrapped)
+
+
 def worker(cfg: dict) -> dict:
     import numpy as np
     import taichi as ti
@@ -91,6 +114,9 @@ def worker(cfg: dict) -> dict:
     from taichi_mps.simulation import Simulation
 
     launches = LaunchCounter()
+    reads = HostReads()
+    if cfg.get("gpu_paths"):
+        os.environ["TAICHI_MPS_GPU_PATHS"] = "1"
     if cfg.get("profile"):   # per-task (parallel loop) counts and times from Taichi's kernel profiler
         _init = ti.init
         ti.init = lambda *a, **k: _init(*a, **{**k, "kernel_profiler": True})
@@ -114,14 +140,14 @@ def worker(cfg: dict) -> dict:
     t_setup = time.perf_counter() - t0
     n = cfg["steps"]
     its = []
-    launches.active = True
+    launches.active = reads.active = True
     t0 = time.perf_counter()
     for _ in range(n):
         sim.step()
         its.append(sim.last_ppe[0])
     ti.sync()
     wall = time.perf_counter() - t0
-    launches.active = False
+    launches.active = reads.active = False
     profile = None
     if cfg.get("profile"):
         ti.profiler.clear_kernel_profiler_info()
@@ -162,6 +188,7 @@ def worker(cfg: dict) -> dict:
             "particle_steps_per_s": N * n / wall, "ppe_iterations": float(np.mean(its)),
             "ppe_residual": sim.last_ppe[1], "phases_ms": phases, "setup_s": t_setup,
             "init_s": t_init, "first_step_s": t_first, "launches_per_step": sum(per_step.values()),
+            "host_reads_per_step": reads.n / n, "gpu_paths": sim.gpu_paths,
             "launches": per_step, "profile": profile, **amg,
             "sim_time_at_end": sim.t, "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
 
@@ -291,6 +318,8 @@ def main():
     ap.add_argument("--repeat", type=int, default=1, help="run each configuration this many times, interleaved")
     ap.add_argument("--profile", action="store_true",
                     help="also run the steps under Taichi's kernel profiler: tasks (parallel loops) per step by kernel")
+    ap.add_argument("--gpu-paths", action="store_true",
+                    help="run the GPU code paths on this arch (parallel sorts, parallel PCG, one status read per step)")
     ap.add_argument("--set", action="append", default=[], help="extra case override KEY=VALUE (repeatable)")
     ap.add_argument("--precision-race", action="store_true",
                     help="f64 against f32 in one process, --repeat rounds of alternating blocks")
@@ -361,7 +390,7 @@ def main():
                                "steps": args.steps if solver != "direct" else max(5, args.steps // 5),
                                "warmup": args.warmup if solver != "direct" else 5, "threads": args.threads,
                                "tolerance": args.tolerance, "precision": precision, "repeat": rep,
-                               "profile": args.profile, "set": args.set}
+                               "profile": args.profile, "set": args.set, "gpu_paths": args.gpu_paths}
                         if not rows:
                             print(HEADER, flush=True)
                         r = run_config(cfg)
@@ -369,6 +398,7 @@ def main():
                         print(format_row(r), flush=True)
                         if args.profile and "error" not in r:
                             print("   launches per step:", {k: round(v, 2) for k, v in r["launches"].items()})
+                            print(f"   host reads per step: {r['host_reads_per_step']:.2f}")
                             print("   tasks per step (profiler):",
                                   {k: (round(v["tasks_per_step"], 1), round(v["ms_per_step"], 3))
                                    for k, v in list(r["profile"].items())[:25]}, flush=True)
