@@ -251,7 +251,7 @@ class Simulation:
             parts.append(f"coupling {self.coupling_model}"
                          + (f" ({self.num_solid} solid particles)" if self.num_solid else ""))
         if self.gpu_paths and self.case.backend.arch == "cpu":
-            parts.append(f"GPU code paths on the CPU ({GPU_PATHS_ENV}=1)")
+            parts.append("GPU code paths forced on the CPU")
         return "; ".join(parts)
 
     # ------------------------------------------------------------------------------------------

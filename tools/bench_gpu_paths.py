@@ -26,6 +26,22 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "tools"))
 
 
+def race_ms(fns: dict, repeat: int) -> dict:
+    """Best time [ms] of each callable, calls interleaved (a shared machine's load hits all alike)."""
+    import taichi as ti
+    best = {k: float("inf") for k in fns}
+    for k, fn in fns.items():
+        fn()
+    for _ in range(repeat):
+        for k, fn in fns.items():
+            ti.sync()
+            t = time.perf_counter()
+            fn()
+            ti.sync()
+            best[k] = min(best[k], 1e3 * (time.perf_counter() - t))
+    return best
+
+
 def best_ms(fn, repeat: int) -> float:
     import taichi as ti
     fn()
@@ -44,7 +60,7 @@ def main():
     ap.add_argument("--size", type=int, default=9000, help="particles of the dam break (fluid + walls)")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--steps", type=int, default=30, help="steps before the PPE capture")
-    ap.add_argument("--repeat", type=int, default=20)
+    ap.add_argument("--repeat", type=int, default=100)
     ap.add_argument("--json", default=str(ROOT / "out" / "bench_gpu_paths.json"))
     args = ap.parse_args()
 
@@ -69,20 +85,21 @@ def main():
         sim.step()
     st = sim.ps.state_numpy()
     ps = sim.ps
-    sort = {}
-    for parallel in (False, True):
-        q = ParticleSystem(st["pos"], st["type"], ps.box_lo, ps.box_hi, ps.search_radius, ps.l0,
-                           parallel_sort=parallel)
-        sort["parallel" if parallel else "serial"] = best_ms(q._counting_sort, args.repeat)
+    grids = {("parallel" if parallel else "serial"): ParticleSystem(
+        st["pos"], st["type"], ps.box_lo, ps.box_hi, ps.search_radius, ps.l0, parallel_sort=parallel)
+        for parallel in (False, True)}
+    sort = race_ms({k: q._counting_sort for k, q in grids.items()}, args.repeat)
     rng = np.random.default_rng(3)
     cyl = [{"center": [0.02 + 0.011 * (i % 25), 0.006 + 0.011 * (i // 25)], "diameter": 0.01} for i in range(150)]
     dcase = case_from_dict({"domain": {"tank": {"width": 0.3, "height": 0.2}, "particle_spacing": 0.0025},
                             "time": {"end": 1.0}, "solids": {"density": 2700.0, "cylinders": cyl}})
+    dems = {}
     for parallel in (False, True):
         dem = DEM(dcase, mode="parallel", parallel_sort=parallel)
         dem.vel.from_numpy(rng.normal(0.0, 0.01, (dem.n, 2)))
-        sort["dem_substep_" + ("parallel" if parallel else "serial")] = best_ms(
-            lambda: dem._substep_parallel(0.0, 1e-6, 0), args.repeat)
+        dems["dem_substep_" + ("parallel" if parallel else "serial")] = (
+            lambda dem=dem: dem._substep_parallel(0.0, 1e-6, 0))
+    sort.update(race_ms(dems, args.repeat))
     out["sort_ms"] = sort
     out["neighbour_build_ratio_parallel_over_serial"] = sort["parallel"] / sort["serial"]
 
@@ -103,7 +120,7 @@ def main():
             gsim.ps.pressure.from_numpy(p0)
             return s.solve()
         it, res = solve()
-        ppe[name] = {"iterations": it, "residual": res, "ms": best_ms(solve, max(3, args.repeat // 4))}
+        ppe[name] = {"iterations": it, "residual": res, "ms": best_ms(solve, max(3, args.repeat // 20))}
     out["ppe"] = ppe
 
     # 3. launches and host reads per step
