@@ -9,12 +9,13 @@ checks gathered into one status read per step (taichi_mps/status.py).
 * The parallel PCG (both preconditioners) must give the direct solver's pressure to the tolerance of
   tests/test_solvers.py (residual 1e-10 -> max |p - p_direct| < 1e-7 max |p_direct|).
 * A stepped run is not bit-identical: the PPE is solved to |r| <= 1e-8 |b| by two different preconditioned
-  iterations, so the two pressures differ by up to ~kappa 1e-8 of max |p| (measured: 2e-9 after 20 steps
-  of the dam break below, kappa being ~1e3 bounds it by 1e-5) and the DEM's parallel kernel differs from
-  the fused one at round-off (tests/test_dem.py). Over a step dt the velocity then moves by
-  dt / rho |grad dp| <= dt / rho * 2 * 1e-5 max|p| / l0, the positions by dt times that; the tolerances below are
-  those bounds summed over the steps run (each docstring gives the figures), and are far above the
-  measured differences, far below any physical change (the runs move particles by ~l0).
+  iterations, so the two pressures differ by up to ~kappa 1e-8 of max |p|: with kappa ~1e3
+  (tests/test_solvers.py) by dp <= 1e-5 max|p| (measured: 2.5e-9 after 25 dam-break steps). The DEM's
+  parallel kernel differs from the fused one at round-off (tests/test_dem.py). Over a step dt the velocity
+  then moves by at most du = dt / rho * 2 dp / l0 and the positions by dt times the velocity difference
+  reached; the tolerances below are those bounds summed over the steps run (each docstring gives the
+  figures): far above the measured differences, far below any physical change (the runs move particles
+  by ~l0).
 """
 import numpy as np
 import pytest
@@ -142,10 +143,10 @@ def _compare(a, b, *, dx: float, du: float, dp: float):
 
 
 def test_dam_break_with_gpu_paths_matches_the_cpu_path():
-    """Dam break, 3940 particles, 25 steps of dt = 1e-3 s (p_max ~ rho g 2a = 2.9 kPa): bound per step
-    du = dt/rho * 2e-5 p_max / l0 = 1.4e-8 m/s, so over 25 steps du < 25 * 1.4e-8 = 3.6e-7 m/s and
-    dx < dt * sum(du) < 25^2/2 * 1.4e-11 = 4.5e-9 m; pressure within 1e-5 max|p| (kappa 1e-8, see the module
-    doc). Measured: dx 1.3e-13 m and dp 2e-9 max|p| after 20 steps. Same time steps, same lost count."""
+    """Dam break, 3940 particles, 25 steps of dt = 0.2 l0 / sqrt(2 g 2a) = 3.3e-4 s, p <= rho g 2a = 2.9 kPa:
+    per step du = dt/rho * 2e-5 p_max / l0 = 4.8e-9 m/s, so over 25 steps du < 25 * 4.8e-9 = 1.2e-7 m/s and
+    dx < dt * (1 + ... + 25) * 4.8e-9 = 5.1e-10 m; pressure within 1e-5 max|p| (module doc). Measured:
+    dx 1.7e-13 m, du 1.2e-10 m/s, dp 2.5e-9 max|p|. Same time steps, same lost count."""
     from taichi_mps.simulation import Simulation
 
     a = Simulation(dam_case())
@@ -155,14 +156,16 @@ def test_dam_break_with_gpu_paths_matches_the_cpu_path():
         assert a.step() == b.step()
     assert a.max_speed == pytest.approx(b.max_speed, rel=1e-6)
     assert a.ps.lost[None] == b.ps.lost[None]
-    _compare(a, b, dx=4.5e-9, du=3.6e-7, dp=1e-5)
+    _compare(a, b, dx=5.1e-10, du=1.2e-7, dp=1e-5)
 
 
 def test_coupled_overlap_mixed_with_gpu_paths_matches_the_cpu_path():
-    """overlap_mixed, 3 aluminium cylinders (D = 1 cm, D/l0 = 4) falling into a 6 x 5 cm pool, 20 steps
-    (dt = 1e-3 s): the liquid bounds of the dam-break test scaled to these steps (p_max ~ 0.5 kPa, l0 =
-    2.5 mm: du = 1e-3/1000 * 2e-5 * 500 / 2.5e-3 = 4e-9 m/s per step, < 1e-7 m/s over 20, dx < 1e-9 m), the
-    bodies within 1e-9 m and 1e-7 m/s (fused against parallel DEM kernel: round-off, tests/test_dem.py)."""
+    """overlap_mixed, 3 aluminium cylinders (D = 1 cm, D/l0 = 4) falling into a 6 x 5 cm pool, 20 steps of
+    dt = 5.0e-4 s, p_max = 0.61 kPa: from the PPE du = 5e-4/1000 * 2e-5 * 610 / 2.5e-3 = 2.4e-9 m/s per step,
+    4.9e-8 m/s over 20 steps, dx < 5e-4 * 210 * 2.4e-9 = 2.5e-10 m; the fused and the parallel DEM kernel
+    differ at round-off (tests/test_dem.py: within 1e-9 over 20 ms), which the liquid inside the bodies
+    follows: tolerances 1e-9 m and 1e-7 m/s for liquid and bodies. Measured: liquid 6.6e-13 m, 1.4e-10 m/s,
+    dp 1.6e-9 max|p|; bodies 3.6e-14 m, 1.9e-11 m/s."""
     from taichi_mps.simulation import Simulation
 
     data = {"domain": {"tank": {"width": 0.06, "height": 0.08}, "particle_spacing": 0.0025},
@@ -204,7 +207,8 @@ class _HostReads:
 
 def test_gpu_path_reads_the_device_twice_per_coupled_step(monkeypatch):
     """With the GPU paths a coupled step reads the device at most twice (the PCG's convergence check, the
-    step's status; the CPU path: 7 reads and 2 array copies, measured): no numpy in the step loop."""
+    step's status; measured 2.0): no numpy in the step loop. The CPU path reads 6 times (the overflow flag
+    after each list build, the liquid speed, the lost count, the bodies' velocities and positions)."""
     from taichi_mps.simulation import Simulation
 
     data = {"domain": {"tank": {"width": 0.06, "height": 0.08}, "particle_spacing": 0.0025},
