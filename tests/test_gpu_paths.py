@@ -107,7 +107,8 @@ def test_parallel_pcg_matches_direct_solver(pc):
     """Still column 0.1 x 0.1 m, l0 = 5 mm (tests/test_solvers.py): two steps with the GPU paths and a
     residual tolerance of 1e-10; after each the direct solver solves the same system, and
     max |p - p_direct| < 1e-7 max |p_direct|. 'mic' on the parallel path is multicolour SSOR: it must need
-    fewer iterations than Jacobi (measured 24 and 47 at step 2)."""
+    clearly fewer iterations than Jacobi (measured at step 2: SSOR 31, Jacobi 49; serial MIC(0) 22), so its
+    bound, 40, is below Jacobi's count; Jacobi's bound is 60."""
     from taichi_mps.fluid.ppe import DirectSolver
     from taichi_mps.simulation import Simulation
 
@@ -127,7 +128,7 @@ def test_parallel_pcg_matches_direct_solver(pc):
         ref = sim.ps.pressure.to_numpy()
         assert np.abs(p - ref).max() < 1e-7 * np.abs(ref).max(), step
         sim.ps.pressure.from_numpy(p)
-    assert it < (35 if pc == "mic" else 80), it
+    assert it < (40 if pc == "mic" else 60), it
 
 
 # --------------------------------------------------------------------------------------------------
