@@ -56,7 +56,10 @@ def parallel_counting_sort(n: ti.template(), key: ti.template(), num_keys: ti.te
         for q in range(a + 1, start[c + 1]):
             v = out[q]
             r = q
-            while r > a and out[r - 1] > v:
-                out[r] = out[r - 1]
-                r -= 1
+            while r > a:   # (Taichi's `and` does not short-circuit: out[r - 1] is read only when r > a)
+                if out[r - 1] > v:
+                    out[r] = out[r - 1]
+                    r -= 1
+                else:
+                    break
             out[r] = v
