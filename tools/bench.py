@@ -106,6 +106,37 @@ class HostReads:
                 setattr(cls, name, wrapped)
 
 
+def field_bytes(obj) -> int:
+    """Bytes of the Taichi fields held as attributes of ``obj`` (and of its ``ti.data_oriented`` attributes one
+    level down, each object counted once): the simulation's own state and scratch, without Taichi's runtime."""
+    import numpy as np
+    import taichi as ti
+    from taichi.lang.field import ScalarField
+    from taichi.lang.matrix import MatrixField
+    size = {ti.f64: 8, ti.f32: 4, ti.i32: 4, ti.i64: 8, ti.u8: 1, ti.i8: 1, ti.u32: 4, ti.i16: 2, ti.u16: 2}
+    seen, total = set(), 0
+
+    def walk(o, depth):
+        nonlocal total
+        if id(o) in seen:
+            return
+        seen.add(id(o))
+        for v in list(vars(o).values()) if hasattr(o, "__dict__") else []:
+            if isinstance(v, MatrixField):
+                if id(v) not in seen:
+                    seen.add(id(v))
+                    total += int(np.prod(v.shape)) * v.n * v.m * size[v.dtype]
+            elif isinstance(v, ScalarField):
+                if id(v) not in seen:
+                    seen.add(id(v))
+                    total += int(np.prod(v.shape)) * size[v.dtype]
+            elif depth > 0 and hasattr(v, "__dict__") and type(v).__module__.startswith("taichi_mps"):
+                walk(v, depth - 1)
+
+    walk(obj, 2)
+    return total
+
+
 def worker(cfg: dict) -> dict:
     import numpy as np
     import taichi as ti
@@ -184,7 +215,9 @@ def worker(cfg: dict) -> dict:
     amg = {}
     if hasattr(sim.solver, "setup_time"):   # AMGSolver: hierarchy builds over all steps run
         amg = {"amg_builds": sim.solver.builds, "amg_setup_ms_per_build": sim.solver.setup_time / max(sim.solver.builds, 1) * 1e3}
+    bytes_per_particle = field_bytes(sim) / N
     return {**cfg, "particles": N, "fluid_particles": sim.num_fluid, "ms_per_step": wall / n * 1e3,
+            "field_bytes_per_particle": bytes_per_particle,
             "particle_steps_per_s": N * n / wall, "ppe_iterations": float(np.mean(its)),
             "ppe_residual": sim.last_ppe[1], "phases_ms": phases, "setup_s": t_setup,
             "init_s": t_init, "first_step_s": t_first, "launches_per_step": sum(per_step.values()),
@@ -275,7 +308,8 @@ def run_config(cfg: dict) -> dict:
 
 
 HEADER = (f"{'N':>7} {'fluid':>6} {'scheme':>8} {'solver':>6} {'prec':>4} {'ms/step':>8} {'p-steps/s':>10} {'PPE it':>7} "
-          f"{'nbr':>6} {'expl':>6} {'asm':>6} {'solve':>7} {'proj':>6} {'launch':>6} {'init s':>6} {'1st s':>6} {'MB':>6}")
+          f"{'nbr':>6} {'expl':>6} {'asm':>6} {'solve':>7} {'proj':>6} {'launch':>6} {'init s':>6} {'1st s':>6} {'MB':>6} "
+          f"{'B/part':>6}")
 
 
 def format_row(r) -> str:
@@ -286,7 +320,8 @@ def format_row(r) -> str:
             f"{r.get('precision', 'f64'):>4} {r['ms_per_step']:>8.2f} "
             f"{r['particle_steps_per_s']:>10.0f} {r['ppe_iterations']:>7.0f} {p['neighbours']:>6.2f} "
             f"{p['explicit']:>6.2f} {p['ppe_assembly']:>6.2f} {p['ppe_solve']:>7.2f} {p['projection']:>6.2f} "
-            f"{r['launches_per_step']:>6.1f} {r['init_s']:>6.2f} {r['first_step_s']:>6.2f} {r['peak_rss_mb']:>6.0f}")
+            f"{r['launches_per_step']:>6.1f} {r['init_s']:>6.2f} {r['first_step_s']:>6.2f} {r['peak_rss_mb']:>6.0f} "
+            f"{r.get('field_bytes_per_particle', float('nan')):>6.0f}")
 
 
 def scaling_exponent(rows):
