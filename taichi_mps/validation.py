@@ -55,14 +55,15 @@ def read_buchner_p1(path: str | Path | None = None) -> tuple[np.ndarray, np.ndar
     return data[:, 0], data[:, 1]
 
 
-def surge_front(a: float, n: int, T_samples, mps: dict | None = None, threads: int = 2, return_sim: bool = False):
+def surge_front(a: float, n: int, T_samples, mps: dict | None = None, threads: int = 2, return_sim: bool = False,
+                precision: str = "f64"):
     """Dam break of a column a x 2a against the left wall of a 5a x 2.4a tank, l0 = a/n: the front
     Z = z/a at the times T = t sqrt(2g/a); z is the right edge (centre + l0/2) of the furthest fluid
     particle within 2 l0 of the floor. With ``return_sim`` also the Simulation (steps, particle count)."""
     from .simulation import Simulation
 
     l0 = a / n
-    case = case_from_dict({"backend": {"threads": threads},
+    case = case_from_dict({"backend": {"threads": threads, "precision": precision},
                            "domain": {"tank": {"width": 5 * a, "height": 2.4 * a}, "particle_spacing": l0},
                            "fluid": {"blocks": [{"x": [0, a], "y": [0, 2 * a]}]}, "mps": dict(mps or {}),
                            "time": {"end": 1.0}})

@@ -12,6 +12,7 @@ the Martin & Moyce (1952) data shipped in taichi_mps/data/, the RMS difference t
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import os
 import sys
@@ -25,15 +26,16 @@ sys.path.insert(0, str(ROOT))
 os.environ.setdefault("TI_SKIP_VERSION_CHECK", "ON")
 
 
-def front(n: int, scheme: str, T_samples, a: float = 0.05, threads: int = 2, tolerance: float = 1e-8):
+def front(n: int, scheme: str, T_samples, a: float = 0.05, threads: int = 2, tolerance: float = 1e-8,
+          precision: str = "f64"):
     """Front Z(T) at l0 = a/n (taichi_mps.validation.surge_front), wall time, steps, particles."""
     from taichi_mps.backend import init_taichi
     from taichi_mps.validation import surge_front
 
-    init_taichi("cpu", "f64", threads)
+    init_taichi("cpu", precision, threads)
     t0 = time.perf_counter()
     Z, sim = surge_front(a, n, T_samples, {"scheme": scheme, "pressure_solver": {"tolerance": tolerance}},
-                         threads=threads, return_sim=True)
+                         threads=threads, return_sim=True, precision=precision)
     return Z, time.perf_counter() - t0, sim.steps, sim.ps.n
 
 
@@ -42,6 +44,7 @@ def main():
     ap.add_argument("--n", type=int, nargs="+", default=[10, 20, 40], help="a / l0")
     ap.add_argument("--schemes", nargs="+", default=["cmps-hs", "standard"])
     ap.add_argument("--tolerance", type=float, default=1e-8)
+    ap.add_argument("--precisions", nargs="+", default=["f64"], help="f64 and/or f32 (f32: use --tolerance 1e-6)")
     ap.add_argument("--json", default=str(ROOT / "out" / "bench_accuracy.json"))
     args = ap.parse_args()
     from taichi_mps.validation import read_martin_moyce, rms_rel
@@ -50,17 +53,18 @@ def main():
     m = T <= 3.5
     T, Zref = T[m], Zref[m]
     rows = []
-    print(f"{'scheme':>8} {'a/l0':>5} {'N':>6} {'steps':>6} {'wall s':>7} {'RMS vs exp':>10} {'RMS vs finest':>13}  Z(T)")
-    for scheme in args.schemes:
+    print(f"{'scheme':>8} {'prec':>4} {'a/l0':>5} {'N':>6} {'steps':>6} {'wall s':>7} {'RMS vs exp':>10} "
+          f"{'RMS vs finest':>13}  Z(T)")
+    for scheme, precision in itertools.product(args.schemes, args.precisions):
         runs = []
         for n in sorted(args.n):
-            Z, wall, steps, N = front(n, scheme, T, tolerance=args.tolerance)
-            runs.append({"scheme": scheme, "a_over_l0": n, "particles": N, "steps": steps, "wall_s": wall,
-                         "Z": Z.tolist(), "rms_rel_vs_experiment": rms_rel(Z, Zref)})
+            Z, wall, steps, N = front(n, scheme, T, tolerance=args.tolerance, precision=precision)
+            runs.append({"scheme": scheme, "precision": precision, "a_over_l0": n, "particles": N, "steps": steps,
+                         "wall_s": wall, "Z": Z.tolist(), "rms_rel_vs_experiment": rms_rel(Z, Zref)})
         finest = np.array(runs[-1]["Z"])
         for r in runs:
             r["rms_rel_vs_finest"] = rms_rel(r["Z"], finest)
-            print(f"{scheme:>8} {r['a_over_l0']:>5} {r['particles']:>6} {r['steps']:>6} {r['wall_s']:>7.1f} "
+            print(f"{scheme:>8} {precision:>4} {r['a_over_l0']:>5} {r['particles']:>6} {r['steps']:>6} {r['wall_s']:>7.1f} "
                   f"{r['rms_rel_vs_experiment']:>10.4f} {r['rms_rel_vs_finest']:>13.4f}  "
                   + " ".join(f"{z:.3f}" for z in r["Z"]))
         rows += runs
