@@ -31,6 +31,7 @@ class ConfigError(Exception):
         super().__init__("invalid case:\n" + "\n".join([f"  - {e}" for e in shown] + tail))
 
 
+REORDER_EVERY = 100      # mps.reorder_every default (README "Performance": tools/bench_order.py)
 MAX_REPORTED = 50        # problems printed (all are kept in ConfigError.errors)
 MAX_UNKNOWN_KEYS = 10    # unknown keys reported per mapping
 
@@ -127,6 +128,8 @@ class MPSConfig:
     #                                 test; auto: density (asymmetry proposed for cmps-hs, README)
     pressure_solver: PressureSolverConfig = _sub(PressureSolverConfig)
     collision: CollisionConfig = _sub(CollisionConfig)
+    reorder_every: int = _num(REORDER_EVERY, ge=0, doc="sort the liquid particles into search-cell order every N "
+                              "steps (neighbours near in memory); 0: never")
 
 
 @dataclass(frozen=True)

@@ -395,7 +395,7 @@ class Runner:
             if self.case.output.vtu:
                 name = f"vtu/particles_{index:06d}.vtu"
                 fields = {"velocity": st["vel"], "pressure": st["pressure"], "number_density": nd / sim.fluid.n0,
-                          "type": st["type"]}
+                          "type": st["type"], "id": st["id"]}   # id: the particle's index at generation
                 if sim.coupling is not None:
                     fields.update(sim.coupling.particle_fields())
                 if sim.fluid.variable_density:

@@ -4,6 +4,7 @@ A case with no ``solids`` compiles no DEM; a case with no ``fluid`` allocates no
 the DEM alone with its own step. A case with both couples them with the model of ``coupling.model``
 (:mod:`taichi_mps.coupling`); only that model is compiled. One coupled step (``Simulation.step``):
 
+    0. every mps.reorder_every steps (on the step count): the liquid's slots sorted into search-cell order
     1. fluid predict: u* = u + dt (nu lap u + g), r* = r + dt u*, neighbour list at r*   (eqs. 6, 11, 19)
     2. coupling: phi, the interaction force f_int / F_int, mixture density            (eqs. 14-17, 22)
     3. pressure: PPE (variable density for two_fluid and overlap_mixed), collision first
@@ -179,6 +180,10 @@ class Simulation:
             from .coupling import make_coupling
             self.coupling = make_coupling(self.coupling_model, self.fluid, self.dem, self.coupling_config,
                                           case.solids.density, int((types == FLUID).sum()), body_of)
+        self.reorder_every = m.reorder_every
+        if self.reorder_every:   # the liquid is the first block of slots (build_fluid_particles)
+            self.ps.enable_reorder(int((types == FLUID).sum()),
+                                   carried=[self.fluid.density] if self.fluid.variable_density else [])
         if case.probes:
             from .fluid.probes import Probes
             faces = [(0, 0.0, 1.0), (0, round(d.tank.width / l0) * l0, -1.0), (1, 0.0, 1.0)]   # lattice faces
@@ -345,6 +350,9 @@ class Simulation:
     def fluid_step(self, dt: float):
         ps, fluid = self.ps, self.fluid
         t0 = _time.perf_counter() if self.timing else 0.0
+        if self.reorder_every and self.steps % self.reorder_every == 0:   # on the step count: restarts repeat it
+            ps.reorder_fluid()
+            self.solver.reordered()
         ps.build_neighbour_list()
         t0 = self._tick("neighbours", t0)
         self._update_gates(self.t, dt)

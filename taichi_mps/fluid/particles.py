@@ -4,6 +4,11 @@ The neighbour list is rebuilt by a counting sort every step. Cells are filled in
 order and scanned in a fixed order, so each particle's neighbour list (and every sum over it) is
 the same from run to run at any thread count: no float atomics touch the state, which is what
 makes ``--restart`` bit-for-bit.
+
+``reorder_fluid`` (every ``mps.reorder_every`` steps) sorts the liquid's slots into search-cell order, so that
+the passes in particle-index order read neighbours that sit near in memory; ``particle_id`` keeps each
+particle's index at generation (README "Performance": 2.9x the non-solve time per step at 80k particles in
+a shuffled order against the cell order).
 """
 
 import math
@@ -64,11 +69,14 @@ class ParticleSystem:
         self.num_ordered = ti.field(ti.i32, ())
         self.overflow = ti.field(ti.i32, ())
         self.lost = ti.field(ti.i32, ())  # particles that left the grid box, now GHOST
+        self.particle_id = ti.field(ti.i32, n)   # index at generation; follows a particle through reorder_fluid
+        self.reorder_range = 0   # reorder_fluid permutes slots [0, reorder_range) (enable_reorder)
 
         self.pos.from_numpy(np.ascontiguousarray(positions))
         self.type.from_numpy(np.ascontiguousarray(types.astype(np.int32)))
         self.vel.fill(0.0)
         self.pressure.fill(0.0)
+        self.particle_id.from_numpy(np.arange(n, dtype=np.int32))
 
     # ------------------------------------------------------------------------------------------
     @ti.func
@@ -199,11 +207,76 @@ class ParticleSystem:
         return bad
 
     # ------------------------------------------------------------------------------------------
+    # Periodic reordering of the liquid into cell order (issue 8)
+    # ------------------------------------------------------------------------------------------
+    def enable_reorder(self, count: int, carried=()):
+        """Let ``reorder_fluid`` permute the slots [0, count) (the liquid: FLUID particles and the GHOSTs they
+        became; walls, dummies, gates and two-fluid solids after them keep their indices). ``carried``: the
+        other per-particle scalar fields whose values survive a step (``fluid.density`` of the variable-density
+        models), permuted along with pos, vel, pressure, type and particle_id. Allocates the scratch fields; call it
+        once (the kernel is compiled with the fields it carries)."""
+        assert not self.reorder_range, "enable_reorder is called once per ParticleSystem"
+        self.reorder_range = int(count)
+        m = max(self.reorder_range, 1)
+        self.reorder_key = ti.field(ti.i32, m)
+        self.reorder_src = ti.field(ti.i32, m)             # slot q takes the particle in slot reorder_src[q]
+        self.reorder_count = ti.field(ti.i32, self.num_cells + 1)   # + one bucket for ghosts (last)
+        self.reorder_start = ti.field(ti.i32, self.num_cells + 2)
+        vec = [(self.pos, ti.Vector.field(self.dim, float, m)), (self.vel, ti.Vector.field(self.dim, float, m))]
+        sca = [(self.pressure, ti.field(float, m))] + [(f, ti.field(f.dtype, m)) for f in carried]
+        ints = [(self.type, ti.field(ti.i32, m)), (self.particle_id, ti.field(ti.i32, m))]
+        self.reorder_pairs = vec + sca + ints
+
+    @ti.kernel
+    def _reorder(self):
+        """Stable counting sort of the slots [0, reorder_range) by search cell (x fastest; ghosts and particles
+        outside the grid last), then a parallel gather of every carried field into scratch and the copy back."""
+        m = self.reorder_range
+        for i in range(m):
+            k = self.num_cells
+            if self.type[i] != GHOST:
+                c = self.cell_index(self.pos[i])
+                if self.inside_grid(c):
+                    k = self.flat(c)
+            self.reorder_key[i] = k
+        for c in range(self.num_cells + 1):
+            self.reorder_count[c] = 0
+        ti.loop_config(serialize=True)
+        for i in range(m):
+            self.reorder_count[self.reorder_key[i]] += 1
+        ti.loop_config(serialize=True)
+        for _ in range(1):
+            self.reorder_start[0] = 0
+            for c in range(self.num_cells + 1):
+                self.reorder_start[c + 1] = self.reorder_start[c] + self.reorder_count[c]
+                self.reorder_count[c] = 0
+        ti.loop_config(serialize=True)
+        for i in range(m):   # serial: within a cell the current index order is kept (deterministic)
+            k = self.reorder_key[i]
+            self.reorder_src[self.reorder_start[k] + self.reorder_count[k]] = i
+            self.reorder_count[k] += 1
+        for q in range(m):
+            src = self.reorder_src[q]
+            for f, tmp in ti.static(self.reorder_pairs):
+                tmp[q] = f[src]
+        for q in range(m):
+            for f, tmp in ti.static(self.reorder_pairs):
+                f[q] = tmp[q]
+
+    def reorder_fluid(self):
+        """Permute the liquid's slots into search-cell order so that neighbours sit near in memory (every
+        pass walks particle-index order and reads its neighbours' fields). The neighbour list and every
+        per-step field are stale afterwards: call it before the step's first neighbour search."""
+        if self.reorder_range:
+            self._reorder()
+
+    # ------------------------------------------------------------------------------------------
     def state_numpy(self) -> dict:
         return {"pos": self.pos.to_numpy(), "vel": self.vel.to_numpy(), "pressure": self.pressure.to_numpy(),
-                "type": self.type.to_numpy(), "lost": np.array(self.lost[None])}
+                "type": self.type.to_numpy(), "id": self.particle_id.to_numpy(), "lost": np.array(self.lost[None])}
 
     def load_state(self, s: dict):
         self.pos.from_numpy(s["pos"]); self.vel.from_numpy(s["vel"])
         self.pressure.from_numpy(s["pressure"]); self.type.from_numpy(s["type"])
+        self.particle_id.from_numpy(s["id"] if "id" in s else np.arange(self.n, dtype=np.int32))
         self.lost[None] = int(s["lost"])

@@ -371,6 +371,9 @@ class PCGSolver:
         for i in range(self.ps.n):
             self.p[i] = self.z[i] + beta * self.p[i]
 
+    def reordered(self):
+        """The particles were permuted (ParticleSystem.reorder_fluid): nothing kept depends on their order."""
+
     def solve(self) -> tuple[int, float]:
         tol = self.tolerance
         if self.serial:
@@ -435,6 +438,9 @@ class DirectSolver:
             else:
                 self.ps.pressure[i] = 0.0
         return ti.Vector([rr, bb])
+
+    def reordered(self):
+        """The particles were permuted (ParticleSystem.reorder_fluid): nothing kept depends on their order."""
 
     def solve(self) -> tuple[int, float]:
         n = self.ps.n
@@ -578,6 +584,11 @@ class AMGSolver:
         self.coarse = ml.coarse_solver
         self.setup_time += _t.perf_counter() - t0
         self.builds += 1
+
+    def reordered(self):
+        """The particles were permuted (ParticleSystem.reorder_fluid): the hierarchy, built on the old order,
+        would precondition the permuted matrix badly; rebuild it at the next solve."""
+        self.levels = None
 
     def solve(self) -> tuple[int, float]:
         if self.blas is None:
