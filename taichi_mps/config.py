@@ -31,7 +31,7 @@ class ConfigError(Exception):
         super().__init__("invalid case:\n" + "\n".join([f"  - {e}" for e in shown] + tail))
 
 
-REORDER_EVERY = 100      # mps.reorder_every default (README "Performance": tools/bench_order.py)
+REORDER_EVERY = 0        # mps.reorder_every default: never (README "Performance": tools/bench_order.py)
 MAX_REPORTED = 50        # problems printed (all are kept in ConfigError.errors)
 MAX_UNKNOWN_KEYS = 10    # unknown keys reported per mapping
 

@@ -4,6 +4,7 @@
     python tools/bench_order.py                         # 20k and 80k, timing + locality (~10 min on 1 core)
     python tools/bench_order.py --sizes 20000 --rounds 2 --no-locality
     python tools/bench_order.py --locality-only --zhang-end 0.5
+    python tools/bench_order.py --sizes 20000 --advance 0.5 --no-locality   # timed in a mixed state
 
 Timing (one process per size, ``backend.threads: 1``): the dam break of cases/dam_break.yaml at the spacing
 giving ``--sizes`` particles runs ``--warmup`` steps; its state is saved, then for each order the same state
@@ -20,7 +21,8 @@ are timed with Simulation.timing (a ti.sync after each phase). Orders, interleav
 
 Locality: mean |i - j| over the neighbour pairs of the fluid particles (i fluid, j any neighbour), at
 t = 0 and after the Zhang case (cases/dam_break_cylinders.yaml, overlap_mixed, l0 = 1.25 mm) has run to
-``--zhang-end`` seconds in generation order, and with the cell order applied to that state.
+``--zhang-end`` seconds in generation order, and with the cell order (or a shuffle) applied to that state;
+that mixed state is then timed in each order (20 steps, 2 rounds, minimum; coupling and DEM in "non_solve").
 Prints JSON (and writes ``--json``, default out/bench_order.json).
 """
 from __future__ import annotations
@@ -96,6 +98,9 @@ def worker_timing(cfg: dict) -> dict:
                                                          f"mps.pressure_solver.method={cfg['solver']}"]
                      + (["mps.reorder_every=0"] if cfg.get("has_reorder") else []))
     sim = Simulation(case)
+    t0 = time.perf_counter()
+    sim.advance_to(cfg.get("advance", 0.0))   # a mixed state: the generation order has decayed
+    advance_s = time.perf_counter() - t0
     for _ in range(cfg["warmup"]):
         sim.step()
     ti.sync()
@@ -137,7 +142,7 @@ def worker_timing(cfg: dict) -> dict:
         ti.sync()
         reorder_ms = (time.perf_counter() - t0) / 10 * 1e3
     g = best["generation"]["non_solve"]
-    return {**cfg, "spacing": sp, "particles": sim.ps.n, "fluid_particles": sim.num_fluid,
+    return {**cfg, "spacing": sp, "t_start": float(base["t"]), "advance_s": advance_s, "particles": sim.ps.n, "fluid_particles": sim.num_fluid,
             "solver_method": sim.solver.method, "ms_min": best, "ms_rounds": res,
             "ppe_iterations": {o: float(np.mean(v)) for o, v in its.items()},
             "mean_index_distance": loc, "reorder_ms": reorder_ms,
@@ -166,10 +171,26 @@ def worker_locality(cfg: dict) -> dict:
     out["run_s"] = time.perf_counter() - t0
     out["steps"] = sim.steps
     base = sim.state_numpy()
-    sim.load_state(permuted_state(sim, base, *fluid_permutation(sim.ps, "cell")))
-    out[f"t{marks[-1]:g}_cell_order"] = mean_index_distance(sim)
-    sim.load_state(permuted_state(sim, base, *fluid_permutation(sim.ps, "shuffled")))
-    out[f"t{marks[-1]:g}_shuffled"] = mean_index_distance(sim)
+    end = f"t{marks[-1]:g}"
+    perms = {o: fluid_permutation(sim.ps, o) for o in ("generation", "cell", "shuffled")}
+    times = {o: [] for o in perms}
+    for r in range(cfg.get("rounds", 2)):   # the mixed state timed in each order (step, coupling and DEM included)
+        for o, perm in perms.items():
+            sim.load_state(permuted_state(sim, base, *perm))
+            if r == 0:
+                out[f"{end}_{o}"] = mean_index_distance(sim)
+            sim.timing = True
+            for k in sim.phase_time:
+                sim.phase_time[k] = 0.0
+            w0 = time.perf_counter()
+            for _ in range(cfg.get("steps", 20)):
+                sim.step()
+            n = cfg.get("steps", 20)
+            ph = {k: v / n * 1e3 for k, v in sim.phase_time.items()}
+            ph["non_solve"] = sum(v for k, v in ph.items() if k != "ppe_solve")
+            ph["step"] = (time.perf_counter() - w0) / n * 1e3
+            times[o].append(ph)
+    out[f"{end}_ms_min"] = {o: {k: min(r[k] for r in v) for k in v[0]} for o, v in times.items()}
     return out
 
 
@@ -189,6 +210,8 @@ def main():
     ap.add_argument("--warmup", type=int, default=5)
     ap.add_argument("--steps", type=int, default=4)
     ap.add_argument("--rounds", type=int, default=2)
+    ap.add_argument("--advance", type=float, default=0.0, help="run the dam break to this time [s] first "
+                    "(generation order, no reorder) so that the timed state is mixed")
     ap.add_argument("--zhang-end", type=float, default=0.5)
     ap.add_argument("--no-locality", action="store_true")
     ap.add_argument("--locality-only", action="store_true")
@@ -205,7 +228,7 @@ def main():
     if not a.locality_only:
         for n in a.sizes:
             r = run("timing", {"size": n, "solver": a.solver, "warmup": a.warmup, "steps": a.steps, "rounds": a.rounds,
-                               "has_reorder": has_reorder})
+                               "has_reorder": has_reorder, "advance": a.advance})
             out["timing"].append(r)
             print(json.dumps(r), flush=True)
     if not a.no_locality:
