@@ -82,9 +82,9 @@ def test_reorder_every_step_gives_the_same_dam_break_by_id():
     """Dam break (l0 = 8 mm, 648 liquid particles), 20 steps reordering every step against never.
 
     The neighbour lists hold the same pairs in another order, so every sum over them changes by round-off
-    (1e-16 relative) and the PCG (warm-started, tolerance 1e-8) may stop one iteration apart. Measured
-    (tools: 60 steps): positions 2.8e-17 m apart after 20 steps, 3.7e-14 m after 60; velocity 1.8e-15 m/s;
-    pressure 5.6e-15 of its maximum. Tolerances: 1e-12 m (1.25e-10 l0), 1e-9 m/s, 1e-7 of max p (10 x the
+    (1e-16 relative) and the PCG (warm-started, tolerance 1e-8) may stop one iteration apart. Measured: after
+    20 steps positions 2.8e-17 m apart, velocity 1.7e-15 m/s, pressure 7.2e-15 of its maximum; after 60 steps
+    8.6e-14 m, 5.1e-11 m/s, 6.4e-10 (a PCG stop one iteration apart). Tolerances: 1e-12 m (1.25e-10 l0), 1e-9 m/s, 1e-7 of max p (10 x the
     PCG tolerance, the most one iteration more or less can move it); every type the same."""
     a, b = dam_break(0), dam_break(1)
     for _ in range(20):
