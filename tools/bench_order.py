@@ -4,7 +4,8 @@
     python tools/bench_order.py                         # 20k and 80k, timing + locality (~10 min on 1 core)
     python tools/bench_order.py --sizes 20000 --rounds 2 --no-locality
     python tools/bench_order.py --locality-only --zhang-end 0.5
-    python tools/bench_order.py --sizes 20000 --advance 0.5 --no-locality   # timed in a mixed state
+    python tools/bench_order.py --sizes 5000 --advance 0.5 --no-locality    # timed in a mixed state (at 20k,
+                                                        # l0 = 1.6 mm, the dam break diverges at t ~ 0.05 s)
 
 Timing (one process per size, ``backend.threads: 1``): the dam break of cases/dam_break.yaml at the spacing
 giving ``--sizes`` particles runs ``--warmup`` steps; its state is saved, then for each order the same state
@@ -157,9 +158,8 @@ def worker_locality(cfg: dict) -> dict:
 
     data = yaml.safe_load((ROOT / "cases" / "dam_break_cylinders.yaml").read_text())
     data["backend"]["threads"] = 1
-    data["mps"] = {**data.get("mps", {}), "reorder_every": 0} if cfg.get("has_reorder") else data.get("mps", {})
-    if not data["mps"]:
-        data.pop("mps")
+    if cfg.get("has_reorder"):   # the run keeps its generation order: that decay is what is measured
+        data["mps"] = {**data.get("mps", {}), "reorder_every": 0}
     sim = Simulation(case_from_dict(data))
     out = {"case": "cases/dam_break_cylinders.yaml", "particles": sim.ps.n, "fluid_particles": sim.num_fluid,
            "t0": mean_index_distance(sim)}
