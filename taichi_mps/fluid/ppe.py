@@ -489,6 +489,9 @@ class PCGSolver:
         it, bb, rr = int(s[ITERATIONS]), s[1], s[2]
         return it, (float(np.sqrt(rr / bb)) if bb > 0 else 0.0)
 
+    def reordered(self):
+        """The particles were permuted (ParticleSystem.reorder_fluid): nothing kept depends on their order."""
+
     def solve(self) -> tuple[int, float]:
         tol = self.tolerance
         if self.serial:
@@ -542,6 +545,9 @@ class DirectSolver:
             else:
                 self.ps.pressure[i] = 0.0
         return ti.Vector([rr, bb])
+
+    def reordered(self):
+        """The particles were permuted (ParticleSystem.reorder_fluid): nothing kept depends on their order."""
 
     def solve(self) -> tuple[int, float]:
         n = self.ps.n
@@ -685,6 +691,11 @@ class AMGSolver:
         self.coarse = ml.coarse_solver
         self.setup_time += _t.perf_counter() - t0
         self.builds += 1
+
+    def reordered(self):
+        """The particles were permuted (ParticleSystem.reorder_fluid): the hierarchy, built on the old order,
+        would precondition the permuted matrix badly; rebuild it at the next solve."""
+        self.levels = None
 
     def solve(self) -> tuple[int, float]:
         if self.blas is None:
