@@ -447,25 +447,28 @@ def dam_break_impact(n: float = 40, mps: dict | None = None, threads: int = 2, T
     return out
 
 
-def still_column_probes(mps: dict | None = None, T: float = 2.0, t_settle: float = 1.0, threads: int = 2) -> dict:
-    """Still column H = 0.1 m in a tank 0.1 m wide, l0 = 5 mm (cases/hydrostatic.yaml), with pressure probes
-    at mid-width at y = 0.025, 0.05, 0.075 m (``mid_*``), on the floor face (``floor``: y = 0) and on the left
-    wall face at y = 0.025 m (``wall``), a wave gauge at mid-width and one 2 l0 from the left wall, a probe
-    above the surface (``air``, y = 0.115 m: no fluid within 2.1 l0) and a velocity probe. Each probe is
-    sampled every step and averaged over (t_settle, T]. Returns {name: (time mean, expected)}: pressure
-    expected rho g (H - y), gauges H, air 0, velocity 0."""
+def still_column_probes(mps: dict | None = None, T: float = 2.0, t_settle: float = 1.0, threads: int = 2,
+                        width: float = 0.1) -> dict:
+    """Still column H = 0.1 m in a tank ``width`` wide (0.1 m: cases/hydrostatic.yaml), l0 = 5 mm, with pressure
+    probes at mid-width at y = 0.025, 0.05, 0.075 m (``mid_*``), on the floor face (``floor``: y = 0) and on the
+    left and right wall faces at y = 0.025 m (``wall``, ``wall_right``), a wave gauge at mid-width and one 2 l0
+    from the left wall, a probe above the surface (``air``, y = 0.115 m: no fluid within 2.1 l0) and a velocity
+    probe. Each probe is sampled every step and averaged over (t_settle, T]. Returns {name: (time mean,
+    expected)}: pressure expected rho g (H - y), gauges H, air 0, velocity 0."""
     from .simulation import Simulation
 
-    H, l0, W = 0.1, 0.005, 0.1
-    probes = [{"name": "mid_025", "kind": "pressure", "position": [0.05, 0.025]},
-              {"name": "mid_050", "kind": "pressure", "position": [0.05, 0.05]},
-              {"name": "mid_075", "kind": "pressure", "position": [0.05, 0.075]},
-              {"name": "floor", "kind": "pressure", "position": [0.05, 0.0]},
+    H, l0, W = 0.1, 0.005, float(width)
+    xm = 0.5 * W
+    probes = [{"name": "mid_025", "kind": "pressure", "position": [xm, 0.025]},
+              {"name": "mid_050", "kind": "pressure", "position": [xm, 0.05]},
+              {"name": "mid_075", "kind": "pressure", "position": [xm, 0.075]},
+              {"name": "floor", "kind": "pressure", "position": [xm, 0.0]},
               {"name": "wall", "kind": "pressure", "position": [0.0, 0.025]},
-              {"name": "air", "kind": "pressure", "position": [0.05, 0.115]},
-              {"name": "gauge_mid", "kind": "elevation", "x": 0.05},
+              {"name": "wall_right", "kind": "pressure", "position": [W, 0.025]},
+              {"name": "air", "kind": "pressure", "position": [xm, 0.115]},
+              {"name": "gauge_mid", "kind": "elevation", "x": xm},
               {"name": "gauge_side", "kind": "elevation", "x": 2 * l0},
-              {"name": "vel", "kind": "velocity", "position": [0.05, 0.05]}]
+              {"name": "vel", "kind": "velocity", "position": [xm, 0.05]}]
     case = case_from_dict({"backend": {"threads": threads},
                            "domain": {"tank": {"width": W, "height": 0.12}, "particle_spacing": l0},
                            "fluid": {"blocks": [{"x": [0.0, W], "y": [0.0, H]}]}, "mps": dict(mps or {}),

@@ -154,15 +154,27 @@ def test_still_column_pressure_probe_reads_hydrostatic(still_column_probes, name
     assert value == pytest.approx(want, rel=0.02)
 
 
+@pytest.fixture(scope="module")
+def face_probes(still_column_probes):
+    """The face sensors in three realizations of the still column: 0.09, 0.10 and 0.11 m wide. Its start-up
+    transient is chaotic and the face sensors sit where the wall-pressure bias lives, so one realization's
+    reading moves with round-off: over these 3 widths x (floor, left and right wall) single realizations read
+    0.977-1.032 rho g (H - y), with MIC(0) at tau = 0.97 and 0.995 alike."""
+    from taichi_mps.validation import still_column_probes as run
+    runs = [still_column_probes] + [run({"scheme": "cmps-hs"}, T=2.0, t_settle=1.0, width=w) for w in (0.09, 0.11)]
+    return {"floor": [r["floor"] for r in runs], "wall": [r[k] for r in runs for k in ("wall", "wall_right")]}
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("name", ["floor", "wall"])
-def test_still_column_wall_face_probe_reads_hydrostatic(still_column_probes, name):
-    """Sensors on a wall face (the floor at y = 0, x = 0.05 m; the left wall x = 0 at y = 0.025 m): fluid-only
-    average extrapolated to the face with dp/dn = rho g . n, within 2 % of rho g (H - y) (issue 11's probe
-    target; measured over t in (1, 2] s: floor 0.983, wall 1.012 with the default surface test (asymmetry);
-    with n* alone the wall read 1.035, the wall-pressure bias of issue 11's cause 3)."""
-    value, want = still_column_probes[name]
-    assert value == pytest.approx(want, rel=0.02)
+def test_still_column_wall_face_probe_reads_hydrostatic(face_probes, name):
+    """Sensors on a wall face (the floor at y = 0, mid-width; the left and right walls at y = 0.025 m): fluid-only
+    average extrapolated to the face with dp/dn = rho g . n, time mean over t in (1, 2] s, then the mean over
+    the three realizations of ``face_probes``: within 2 % of rho g (H - y) (issue 11's probe target; measured
+    floor 1.001, walls 1.010; with n* alone the left wall of the 0.1 m column read 1.035, the wall-pressure
+    bias of issue 11's cause 3). One realization alone is not a test of it: it scatters by +-2.5 %."""
+    ratios = [value / want for value, want in face_probes[name]]
+    assert np.mean(ratios) == pytest.approx(1.0, rel=0.02)
 
 
 @pytest.mark.slow
