@@ -322,8 +322,9 @@ def impact():
     return dam_break_impact(20, {"scheme": "cmps-hs"}, threads=2, T_end=6.0)
 
 
-IMPACT_FIGURES = ("measured at H/l0 = 20, CMPS-HS (asymmetry surface test): arrival T = 2.71 against 2.48 (+0.24); "
-                  "the moving average is 0.64 rho g H below the experiment's at T = 2.85 (RMS 0.31 over [2.7, 5.5]); "
+IMPACT_FIGURES = ("measured at H/l0 = 20, CMPS-HS (asymmetry surface test, MIC(0) in Eisenstat's form, tau = 0.995): "
+                  "arrival T = 2.80 against 2.48 (+0.32); the moving average is 0.66 rho g H below the experiment's "
+                  "at T = 2.77 (RMS 0.34 over [2.7, 5.5]); with the textbook MIC(0) at tau = 0.97 +0.24, 0.64 and 0.31; "
                   "with n* alone +0.37, 0.66 and 0.30. The water reaches "
                   "the wall at the experiment's time, but the run-up sheet over the sensor is 1-2 particles thick "
                   "(H/l0 = 30, T = 2.6-2.75: 2-6 fluid particles within 2.1 l0, n*/n0 0.4-0.9, all free surface, "
@@ -348,8 +349,11 @@ def test_impact_moving_average_follows_the_experiment(impact):
 @pytest.mark.slow
 def test_impact_peak_of_the_average(impact):
     """Issue 11: the peak of the 0.2-T moving average within 20 % of the experiment's (0.750 rho g H, the
-    second bump at T = 5.85). Measured at H/l0 = 20: 0.718 (0.96; 1.03 with n* alone), the bump of a noisy
-    record; not a sign of agreement: H/l0 = 30 / 40 / 60 gave 0.80 / 0.69 / 0.74 with n* alone (README)."""
+    second bump at T = 5.85). Measured at H/l0 = 20: 0.601 (0.80) with MIC(0) in Eisenstat's form at tau =
+    0.995, the bump of a noisy record that moves with round-off: 0.96 with the textbook MIC(0) at tau = 0.97,
+    0.85 in Eisenstat's form at 0.97, 0.72-0.94 with the liquid reordered every 1-200 steps (8 of 11 such
+    realizations within 20 %); not a sign of agreement: H/l0 = 30 / 40 / 60 gave 0.80 / 0.69 / 0.74 with n*
+    alone (README)."""
     assert impact["peak_ratio"] == pytest.approx(1.0, abs=0.2)
 
 
