@@ -192,22 +192,30 @@ class PCGSolver:
             for q in range(m):
                 self.z[q] = self.r[q] / self.d[q]
 
+    @ti.func
+    def start_serial(self, warm, m):
+        """Gather the rows, factor MIC(0) (when it is the preconditioner), r = b - A x; returns [|b|^2, |r|^2]."""
+        self.gather_ordered_system(warm)
+        if ti.static(self.mic):
+            self.factor_mic(m)
+        self.matvec(self.x, self.Ap, m)
+        bb = 0.0
+        rr = 0.0
+        for q in range(m):
+            self.r[q] = self.b[q] - self.Ap[q]
+            bb += self.b[q] * self.b[q]
+            rr += self.r[q] * self.r[q]
+        return ti.Vector([bb, rr])
+
     @ti.kernel
     def _solve_serial(self, tol: float, max_it: ti.i32, warm: ti.i32) -> ti.types.vector(2, float):
         """The whole PCG solve in one kernel; every loop is serial (fixed summation order)."""
         ti.loop_config(serialize=True)
         for _ in range(1):
             m = self.ps.num_ordered[None]
-            self.gather_ordered_system(warm)
-            if ti.static(self.mic):
-                self.factor_mic(m)
-            self.matvec(self.x, self.Ap, m)
-            bb = 0.0
-            rr = 0.0
-            for q in range(m):
-                self.r[q] = self.b[q] - self.Ap[q]
-                bb += self.b[q] * self.b[q]
-                rr += self.r[q] * self.r[q]
+            norms = self.start_serial(warm, m)
+            bb = norms[0]
+            rr = norms[1]
             it = 0
             if rr > tol * tol * bb and bb > 0.0:
                 self.precondition(m)
@@ -288,15 +296,9 @@ class PCGSolver:
         ti.loop_config(serialize=True)
         for _ in range(1):
             m = self.ps.num_ordered[None]
-            self.gather_ordered_system(warm)
-            self.factor_mic(m)
-            self.matvec(self.x, self.Ap, m)
-            bb = 0.0
-            rr = 0.0
-            for q in range(m):
-                self.r[q] = self.b[q] - self.Ap[q]
-                bb += self.b[q] * self.b[q]
-                rr += self.r[q] * self.r[q]
+            norms = self.start_serial(warm, m)
+            bb = norms[0]
+            rr = norms[1]
             it = 0
             checks = 0
             done = 0
