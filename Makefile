@@ -22,7 +22,7 @@ run: venv
 	$(BIN)/taichi-mps report $(OUT) -o $(OUT)/report
 
 test: venv
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q -n 2 --dist loadfile
 
 bench: venv
 	$(BIN)/python tools/bench.py
