@@ -416,6 +416,12 @@ class _null:
         return False
 
 
+def write_json(path, rows):
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    Path(path).write_text(json.dumps(rows, indent=2))
+    print(f"wrote {path}")
+
+
 def main():
     from bench import spacing_for
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -451,9 +457,7 @@ def main():
             allrows[f"{name} {sim.ps.n}"] = {"particles": sim.ps.n, "iterations": r}
             print(f"{name:>40} {sim.ps.n:>7} " + " ".join(f"{r[str(t)]['mean']:>8.1f} ({r[str(t)]['max']:>3.0f})"
                                                        for t in args.taus), flush=True)
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps(allrows, indent=2))
-        print(f"wrote {args.json}")
+        write_json(args.json, allrows)
         return
     if args.forms:
         print(f"{'N':>7} {'rows':>7} {'it':>6} {'it Eis.':>7} {'checks':>6} {'textbook ms':>11} {'Eisenstat ms':>12} "
@@ -465,9 +469,7 @@ def main():
             print(f"{r['particles']:>7} {r['rows']:>7} {r['textbook_iterations']:>6.1f} {r['eisenstat_iterations']:>7.1f} "
                   f"{r['eisenstat_checks']:>6.1f} {r['textbook_ms']:>11.2f} {r['eisenstat_ms']:>12.2f} "
                   f"{r['textbook_ms'] / r['eisenstat_ms']:>8.2f} {r['max_dp_over_p']:>9.1e}", flush=True)
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps(allrows, indent=2))
-        print(f"wrote {args.json}")
+        write_json(args.json, allrows)
         return
     if args.race:
         print(f"{'N':>7} {'rows':>7} {'MIC it':>6} {'MIC ms':>8} {'AMG it':>6} {'xfer ms':>8} {'setup ms':>8} "
@@ -481,9 +483,7 @@ def main():
                   f"{r.get('amg_reuse1_iterations', float('nan')):>9.1f} {r.get('amg_reuse1', float('nan')):>9.1f} "
                   f"{r.get('amg_reuse5_iterations', float('nan')):>9.1f} {r.get('amg_reuse5', float('nan')):>9.1f}",
                   flush=True)
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps(allrows, indent=2))
-        print(f"wrote {args.json}")
+        write_json(args.json, allrows)
         return
     for size in args.sizes:
         spacing = spacing_for(size)
@@ -501,9 +501,7 @@ def main():
                 extra["shift_over_diag"] = f"{d['shift_over_diag']:.2e}"
             print(f"{name:>24} {d['iterations']:>8.1f} {d['iterations_min']:>4} {d['iterations_max']:>4} "
                   f"{d['err']:>17.2e}  {extra if extra else ''}", flush=True)
-    Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.json).write_text(json.dumps(allrows, indent=2))
-    print(f"wrote {args.json}")
+    write_json(args.json, allrows)
 
 
 if __name__ == "__main__":

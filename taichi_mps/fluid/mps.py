@@ -220,16 +220,7 @@ class MPSFluid:
     @ti.func
     def gradient_standard(self, i, phi: ti.template(), phi_hat: ti.template()):
         """Eq. (2) with phihat: (d/n0) sum_j (phi_j - phihat_i) r_ij w_ij / |r_ij|^2 (phi clipped >= 0)."""
-        g = ti.Vector.zero(float, self.dim)
-        for k in range(self.ps.neighbour_count[i]):
-            j = self.ps.neighbours[i, k]
-            if self.in_pressure_field(j):
-                rij = self.ps.pos[j] - self.ps.pos[i]
-                r2 = rij.norm_sqr()
-                w = weight(ti.sqrt(r2), self.re_n)
-                if w > 0.0:
-                    g += (ti.max(phi[j], 0.0) - phi_hat[i]) * rij * (w / r2)
-        return self.grad_coeff * g
+        return self._pair_gradient(i, phi, -phi_hat[i])
 
     @ti.func
     def gradient_cmps(self, i, phi: ti.template(), phi_hat: ti.template()):
@@ -241,20 +232,19 @@ class MPSFluid:
         bracket is constant and the gradient vanishes (it is the gradient of phi - phihat), so a
         still column gets no support. We subtract no local minimum (only the clip at 0), which keeps
         the antisymmetry and is exact for linear fields on the lattice. ``phi_hat`` is unused here."""
-        return self._pair_gradient(i, phi, 1.0)
+        return self._pair_gradient(i, phi, ti.max(phi[i], 0.0))
 
     @ti.func
     def gradient_consistent(self, i, phi: ti.template()):
         """(d/n0) sum_j (phi_j - phi_i) r_ij w_ij / |r_ij|^2 (phi clipped >= 0); with the corrective matrix
         (always on for this gradient) exact for linear fields on any arrangement, but not antisymmetric."""
-        return self._pair_gradient(i, phi, -1.0)
+        return self._pair_gradient(i, phi, -ti.max(phi[i], 0.0))
 
     @ti.func
-    def _pair_gradient(self, i, phi: ti.template(), own: ti.template()):
-        """(d/n0) sum_j (phi_j + own phi_i) r_ij w_ij / |r_ij|^2, phi clipped >= 0: own = +1 the CMPS sum,
-        own = -1 the difference (both compiled to their own loop)."""
+    def _pair_gradient(self, i, phi: ti.template(), offset):
+        """(d/n0) sum_j (phi_j + offset) r_ij w_ij / |r_ij|^2, phi_j clipped >= 0: offset = -phihat_i the
+        standard gradient, +phi_i the CMPS sum, -phi_i the difference."""
         g = ti.Vector.zero(float, self.dim)
-        pi = ti.max(phi[i], 0.0)
         for k in range(self.ps.neighbour_count[i]):
             j = self.ps.neighbours[i, k]
             if self.in_pressure_field(j):
@@ -262,7 +252,7 @@ class MPSFluid:
                 r2 = rij.norm_sqr()
                 w = weight(ti.sqrt(r2), self.re_n)
                 if w > 0.0:
-                    g += (ti.max(phi[j], 0.0) + own * pi) * rij * (w / r2)
+                    g += (ti.max(phi[j], 0.0) + offset) * rij * (w / r2)
         return self.grad_coeff * g
 
     @ti.func

@@ -241,7 +241,7 @@ class ParticleSystem:
         assert not self.reorder_range, "enable_reorder is called once per ParticleSystem"
         self.reorder_range = int(count)
         m = max(self.reorder_range, 1)
-        self.reorder_key = ti.field(ti.i32, m)
+        self.reorder_key = ti.field(ti.i32, self.n)
         self.reorder_src = ti.field(ti.i32, m)             # slot q takes the particle in slot reorder_src[q]
         self.reorder_count = ti.field(ti.i32, self.num_cells + 1)   # + one bucket for ghosts (last)
         self.reorder_start = ti.field(ti.i32, self.num_cells + 2)
@@ -255,29 +255,18 @@ class ParticleSystem:
         """Stable counting sort of the slots [0, reorder_range) by search cell (x fastest; ghosts and particles
         outside the grid last), then a parallel gather of every carried field into scratch and the copy back."""
         m = self.reorder_range
-        for i in range(m):
-            k = self.num_cells
-            if self.type[i] != GHOST:
-                c = self.cell_index(self.pos[i])
-                if self.inside_grid(c):
-                    k = self.flat(c)
+        for i in range(self.n):   # key: the search cell, num_cells for ghosts; slots from m on stay out (-1)
+            k = -1
+            if i < m:
+                k = self.num_cells
+                if self.type[i] != GHOST:
+                    c = self.cell_index(self.pos[i])
+                    if self.inside_grid(c):
+                        k = self.flat(c)
             self.reorder_key[i] = k
-        for c in range(self.num_cells + 1):
-            self.reorder_count[c] = 0
-        ti.loop_config(serialize=True)
-        for i in range(m):
-            self.reorder_count[self.reorder_key[i]] += 1
-        ti.loop_config(serialize=True)
-        for _ in range(1):
-            self.reorder_start[0] = 0
-            for c in range(self.num_cells + 1):
-                self.reorder_start[c + 1] = self.reorder_start[c] + self.reorder_count[c]
-                self.reorder_count[c] = 0
-        ti.loop_config(serialize=True)
-        for i in range(m):   # serial: within a cell the current index order is kept (deterministic)
-            k = self.reorder_key[i]
-            self.reorder_src[self.reorder_start[k] + self.reorder_count[k]] = i
-            self.reorder_count[k] += 1
+        # within a cell the current index order is kept (deterministic)
+        self.sort_by_key(self.reorder_key, self.num_cells + 1, self.reorder_count, self.reorder_start,
+                         self.reorder_src)
         for q in range(m):
             src = self.reorder_src[q]
             for f, tmp in ti.static(self.reorder_pairs):

@@ -177,12 +177,8 @@ class PCGSolver:
     def precondition(self, m):
         """z = M^-1 r: MIC(0) forward and backward sweeps, or Jacobi."""
         if ti.static(self.mic):
-            for q in range(m):
-                y = self.r[q]
-                for e in range(self.row_start[q], self.row_mid[q]):
-                    y -= self.val[e] * self.z[self.col[e]]
-                self.z[q] = y * self.pinv[q]
-            for qq in range(m):
+            self.forward_solve(self.r, self.z, m)
+            for qq in range(m):   # z = (P + L^T)^-1 P z
                 q = m - 1 - qq
                 s = 0.0
                 for e in range(self.row_mid[q], self.row_start[q + 1]):
