@@ -113,6 +113,10 @@ class MPSFluid:
         self.gradient_correction = bool(gradient_correction) or self.consistent_gradient
         self.wall_extrapolate = wall_pressure == "extrapolate"
         self.surface_detection = surface_detection
+        # the HS rate sum in assemble_ppe's one neighbour walk, except with hs_kappa and fluid-only sources: there
+        # the rate 0-or-(rate/kappa) becomes a select that LLVM's fast math folds (1/kappa) into rho (rounding
+        # differs in the last bit from the separate loop); that variant keeps its own loop (number_density_rate)
+        self.rate_in_row_walk = self.hs_source and (self.wall_source or self.hs_scale == 1.0)
         self.count0 = lattice_count(radius_laplacian, d)          # neighbours within re_lap on the lattice
         self.asym_flat = flat_surface_asymmetry(radius_laplacian, d)   # |a| of a flat free-surface row
         self.collision = collision is not None and collision.enabled
@@ -133,6 +137,8 @@ class MPSFluid:
         self.coeff = ti.field(float, (n, K))      # off-diagonal magnitudes: A_ij = -coeff
         self.p_hat = ti.field(float, n)
         self.max_speed_sq = ti.field(float, ())
+        # what assemble_ppe's one neighbour walk gathers for row i (``ppe_row_sums``)
+        self.row_sums = ti.types.struct(rate=float, asym=ti.types.vector(d, float), count=ti.i32)
         self.variable_density = bool(variable_density)
         if self.variable_density:
             self.density = ti.field(float, n)     # rho_i [kg/m^3]; set by the coupling model
@@ -187,14 +193,29 @@ class MPSFluid:
             j = self.ps.neighbours[i, k]
             rij = self.ps.pos[j] - self.ps.pos[i]
             r = rij.norm()
-            if 0.0 < r < self.re_n:
-                if ti.static(self.wall_extrapolate):
-                    # the wall's dp/dn = rho g.n already stops the approach to the wall: counting it in the
-                    # source as well doubles the support (measured: floor +7.7 % over hydrostatic)
-                    if self.ps.type[j] == WALL:
-                        continue
-                s -= self.re_n / (r * r * r) * rij.dot(vel[j] - vel[i])
+            if self.counts_in_rate(j, r):
+                s -= self.rate_pair_term(i, j, rij, r, vel)
         return s
+
+    @ti.func
+    def counts_in_rate(self, j, r):
+        """Neighbour j inside re takes part in the HS rate; with ``wall_extrapolate`` walls do not: the wall's
+        dp/dn = rho g.n already stops the approach to the wall, counting it in the source as well doubles the
+        support (measured: floor +7.7 % over hydrostatic)."""
+        inside = 0.0 < r < self.re_n
+        if ti.static(self.wall_extrapolate):
+            inside = inside and self.ps.type[j] != WALL
+        return inside
+
+    @ti.func
+    def rate_pair_term(self, i, j, rij, r, vel: ti.template()):
+        """(re/|r_ij|^3) (r_ij . u_ij): pair j's share of -Dn_i/Dt (HS source)."""
+        return self.re_n / (r * r * r) * rij.dot(vel[j] - vel[i])
+
+    @ti.func
+    def laplacian_pair_coefficient(self, i, j, w):
+        """Eq. (3) off-diagonal magnitude (2d/(lambda n0)) w_ij (re_lap), times the pair mobility: -A_ij."""
+        return self.lap_coeff * w * self.pair_mobility(i, j)
 
     @ti.func
     def laplacian(self, i, phi: ti.template()):
@@ -289,31 +310,30 @@ class MPSFluid:
         return g
 
     @ti.func
-    def sparse_neighbourhood(self, i):
+    def surface_pair_terms(self, sums: ti.template(), rij, r, w):
+        """Neighbour j's share of the second surface test (``surface_detection``), w = w_ij at re_lap: 'count'
+        counts r_ij < re_lap, 'asymmetry' adds r_ij w_ij / |r_ij| to a and counts w_ij > 0."""
+        if ti.static(self.surface_detection == "count"):
+            if r < self.re_lap:
+                sums.count += 1
+        elif ti.static(self.surface_detection == "asymmetry"):
+            if w > 0.0:
+                sums.asym += rij * (w / r)
+                sums.count += 1
+
+    @ti.func
+    def sparse_neighbourhood(self, sums):
         """Second surface test for a particle with n* < beta n0 (``surface_detection``): 'count' (Lee et al.
         2011): fewer than COUNT_FRACTION of the lattice's neighbours within re_lap; 'asymmetry' (Khayyer,
-        Gotoh & Shao 2009): |sum_j (r_ij/r) w_ij| / n0 (re_lap) above ASYMMETRY_FRACTION of a flat surface's."""
+        Gotoh & Shao 2009): |sum_j (r_ij/r) w_ij| / n0 (re_lap) above ASYMMETRY_FRACTION of a flat surface's.
+        ``sums``: the row's ``surface_pair_terms``."""
         sparse = 1
         if ti.static(self.surface_detection == "count"):
-            c = 0
-            for k in range(self.ps.neighbour_count[i]):
-                j = self.ps.neighbours[i, k]
-                if (self.ps.pos[j] - self.ps.pos[i]).norm() < self.re_lap:
-                    c += 1
-            sparse = c < COUNT_FRACTION * self.count0
+            sparse = sums.count < COUNT_FRACTION * self.count0
         elif ti.static(self.surface_detection == "asymmetry"):
-            a = ti.Vector.zero(float, self.dim)
-            c = 0
-            for k in range(self.ps.neighbour_count[i]):
-                j = self.ps.neighbours[i, k]
-                rij = self.ps.pos[j] - self.ps.pos[i]
-                r = rij.norm()
-                w = weight(r, self.re_lap)
-                if w > 0.0:
-                    a += rij * (w / r)
-                    c += 1
             # a sparse but balanced cloud (a splash drop) has a small |a| too: half the neighbours is the floor
-            sparse = a.norm() > ASYMMETRY_FRACTION * self.asym_flat * self.n0_lap or c < 0.5 * self.count0
+            sparse = sums.asym.norm() > ASYMMETRY_FRACTION * self.asym_flat * self.n0_lap \
+                or sums.count < 0.5 * self.count0
         return sparse
 
     @ti.func
@@ -381,42 +401,111 @@ class MPSFluid:
                 self.vel_star[i] += self.velocity_change[i]
                 self.ps.pos[i] += dt * self.velocity_change[i]
 
+    @ti.func
+    def is_ppe_row(self, i):
+        """Particle i may get a PPE row (surface test, source, Laplacian): fluid, solid and wall particles,
+        walls not with ``wall_extrapolate`` (their Dirichlet p comes from the fluid)."""
+        row = self.in_pressure_field(i)
+        if ti.static(self.wall_extrapolate):
+            row = row and self.ps.type[i] != WALL
+        return row
+
+    @ti.func
+    def ppe_row_sums(self, i, rate_row, surface_candidate):
+        """One walk over the neighbours of PPE row i, |r_ij| computed once: the HS rate sum_j (re/r^3) r_ij . u*_ij
+        (Khayyer & Gotoh 2009; only where ``rate_row``, the rows whose source uses it), the second surface test's
+        sums (only for a ``surface_candidate``, n* < beta n0) and the tentative eq. (3) coefficients coeff[i, k]
+        (0 for neighbours outside the pressure field; ``mask_dirichlet_neighbours`` drops the surface ones once
+        every row is classified).
+
+        n*_i stays in its own loop (``number_density_at``): LLVM vectorises that plain sum (fast math
+        reassociates it into 8 partial sums), cheaply, and only that loop shape reproduces its rounding. Without
+        ``rate_in_row_walk`` the rate is left to ``ppe_source``."""
+        sums = self.row_sums(rate=0.0, asym=ti.Vector.zero(float, self.dim), count=0)
+        for k in range(self.ps.neighbour_count[i]):
+            j = self.ps.neighbours[i, k]
+            rij = self.ps.pos[j] - self.ps.pos[i]
+            r = rij.norm()
+            if ti.static(self.rate_in_row_walk):
+                if rate_row and self.counts_in_rate(j, r):
+                    sums.rate -= self.rate_pair_term(i, j, rij, r, self.vel_star)
+            w = weight(r, self.re_lap)
+            if surface_candidate:
+                self.surface_pair_terms(sums, rij, r, w)
+            c = 0.0
+            if self.in_pressure_field(j):
+                c = self.laplacian_pair_coefficient(i, j, w)
+            self.coeff[i, k] = c
+        return sums
+
+    @ti.func
+    def ppe_source(self, i, t, n_star, rate_sum, dt):
+        """b_i = -lap p of an inside row. cmps-hs: lap p = -(rho/(n0 dt)) Dn/Dt - c (rho/dt^2)(n*-n0)/n0 (HS
+        source, Khayyer & Gotoh 2009, with the density_correction term; the rate only in fluid rows unless
+        ``wall_source``), or ECS (Khayyer & Gotoh 2011); standard: gamma (rho/dt^2)(n*-n0)/n0."""
+        b = 0.0
+        compress = (n_star - self.n0) / self.n0
+        if ti.static(self.hs_source):
+            rate = 0.0
+            if ti.static(self.wall_source) or t != WALL:
+                if ti.static(self.rate_in_row_walk):
+                    rate = self.hs_scale * rate_sum
+                else:
+                    rate = self.hs_scale * self.number_density_rate(i, self.vel_star)
+            if ti.static(self.ecs):
+                # ECS (Khayyer & Gotoh 2011): |(n-n0)/n0| (rho/(n0 dt)) Dn/Dt
+                #   + |(dt/n0) Dn/Dt| (rho/dt^2)(n-n0)/n0, at n*, u* (the paper: time level k)
+                b = self.rho / (self.n0 * dt) * rate * (1.0 + ti.abs(compress)) \
+                    + ti.abs(dt * rate / self.n0) * self.rho / (dt * dt) * compress
+            else:
+                b = self.rho / (self.n0 * dt) * rate \
+                    + self.density_correction * self.rho / (dt * dt) * compress
+        else:
+            b = self.relaxation * self.rho / (dt * dt) * compress
+        return b
+
+    @ti.func
+    def mask_dirichlet_neighbours(self, i):
+        """Eq. (3) row i from its tentative coefficients: A_ii = sum_j coeff_ij over every pressure-field
+        neighbour; a neighbour outside the system (surface, p = 0; with ``wall_extrapolate`` a wall, p known)
+        leaves the row (coeff 0) and its known c p_j moves to the right-hand side. Returns A_ii."""
+        diag = 0.0
+        known = 0.0   # Dirichlet wall values moved to the right-hand side
+        for k in range(self.ps.neighbour_count[i]):
+            j = self.ps.neighbours[i, k]
+            c = self.coeff[i, k]
+            diag += c
+            if not self.in_system[j]:
+                if ti.static(self.wall_extrapolate):
+                    if self.ps.type[j] == WALL:
+                        known += c * self.ps.pressure[j]   # last extrapolated wall pressure
+                self.coeff[i, k] = 0.0   # Dirichlet neighbour: p_j = 0 moves nothing to the right-hand side
+        if ti.static(self.wall_extrapolate):
+            self.source[i] += known
+        return diag
+
     @ti.kernel
     def assemble_ppe(self, dt: float):
         """Source and matrix of the PPE  A p = b  with A = -lap (eq. 3), rows for fluid/wall particles
-        that are not on the free surface (n* < beta n0 gets the Dirichlet condition p = 0)."""
+        that are not on the free surface (n* < beta n0 gets the Dirichlet condition p = 0). Two passes: n* and
+        one neighbour walk per PPE row (``ppe_row_sums``), then, with every row classified, the Dirichlet masks
+        (``mask_dirichlet_neighbours``)."""
         for i in range(self.ps.n):
             t = self.ps.type[i]
             n_star = 0.0
             b = 0.0
             inside = 0
             surface = 0
-            if ti.static(self.wall_extrapolate) and t == WALL:
-                n_star = self.number_density_at(i)   # Dirichlet row: p from the fluid (correct)
-            elif self.in_pressure_field(i):
+            if t != GHOST:
                 n_star = self.number_density_at(i)
-                if n_star < self.beta * self.n0 and self.sparse_neighbourhood(i):
-                    surface = 1
-                else:
-                    inside = 1
-                    compress = (n_star - self.n0) / self.n0
-                    if ti.static(self.hs_source):
-                        # lap p = -(rho/(n0 dt)) Dn/Dt - c (rho/dt^2)(n*-n0)/n0   ->  b = -lap p
-                        rate = 0.0
-                        if ti.static(self.wall_source) or t != WALL:
-                            rate = self.hs_scale * self.number_density_rate(i, self.vel_star)
-                        if ti.static(self.ecs):
-                            # ECS (Khayyer & Gotoh 2011): |(n-n0)/n0| (rho/(n0 dt)) Dn/Dt
-                            #   + |(dt/n0) Dn/Dt| (rho/dt^2)(n-n0)/n0, at n*, u* (the paper: time level k)
-                            b = self.rho / (self.n0 * dt) * rate * (1.0 + ti.abs(compress)) \
-                                + ti.abs(dt * rate / self.n0) * self.rho / (dt * dt) * compress
-                        else:
-                            b = self.rho / (self.n0 * dt) * rate \
-                                + self.density_correction * self.rho / (dt * dt) * compress
+                if self.is_ppe_row(i):
+                    candidate = n_star < self.beta * self.n0   # free surface if the second test agrees
+                    sums = self.ppe_row_sums(i, ti.static(self.wall_source) or t != WALL, candidate)
+                    if candidate and self.sparse_neighbourhood(sums):
+                        surface = 1
                     else:
-                        b = self.relaxation * self.rho / (dt * dt) * compress
-            elif t == DUMMY:
-                n_star = self.number_density_at(i)
+                        inside = 1
+                        b = self.ppe_source(i, t, n_star, sums.rate, dt)
             self.number_density[i] = n_star
             self.is_surface[i] = surface
             self.in_system[i] = inside
@@ -424,23 +513,7 @@ class MPSFluid:
         for i in range(self.ps.n):
             diag = 1.0
             if self.in_system[i]:
-                diag = 0.0
-                known = 0.0   # Dirichlet wall values moved to the right-hand side
-                for k in range(self.ps.neighbour_count[i]):
-                    j = self.ps.neighbours[i, k]
-                    c = 0.0
-                    if self.in_pressure_field(j):
-                        c = self.lap_coeff * weight((self.ps.pos[j] - self.ps.pos[i]).norm(), self.re_lap) \
-                            * self.pair_mobility(i, j)
-                        diag += c
-                        if not self.in_system[j]:
-                            if ti.static(self.wall_extrapolate):
-                                if self.ps.type[j] == WALL:
-                                    known += c * self.ps.pressure[j]   # last extrapolated wall pressure
-                            c = 0.0   # Dirichlet neighbour: p_j = 0 moves nothing to the right-hand side
-                    self.coeff[i, k] = c
-                if ti.static(self.wall_extrapolate):
-                    self.source[i] += known
+                diag = self.mask_dirichlet_neighbours(i)
             self.diag[i] = diag
 
     @ti.func
