@@ -402,15 +402,6 @@ class MPSFluid:
                 self.ps.pos[i] += dt * self.velocity_change[i]
 
     @ti.func
-    def is_ppe_row(self, i):
-        """Particle i may get a PPE row (surface test, source, Laplacian): fluid, solid and wall particles,
-        walls not with ``wall_extrapolate`` (their Dirichlet p comes from the fluid)."""
-        row = self.in_pressure_field(i)
-        if ti.static(self.wall_extrapolate):
-            row = row and self.ps.type[i] != WALL
-        return row
-
-    @ti.func
     def ppe_row_sums(self, i, rate_row, surface_candidate):
         """One walk over the neighbours of PPE row i, |r_ij| computed once: the HS rate sum_j (re/r^3) r_ij . u*_ij
         (Khayyer & Gotoh 2009; only where ``rate_row``, the rows whose source uses it), the second surface test's
@@ -496,16 +487,21 @@ class MPSFluid:
             b = 0.0
             inside = 0
             surface = 0
-            if t != GHOST:
+            # n* at three call sites, as before the fusion: LLVM vectorises each copy of the sum on its own, and
+            # with f32 two copies can round differently (measured: one dummy particle's n*, last bit)
+            if ti.static(self.wall_extrapolate) and t == WALL:
+                n_star = self.number_density_at(i)   # Dirichlet row: p from the fluid (correct)
+            elif self.in_pressure_field(i):
                 n_star = self.number_density_at(i)
-                if self.is_ppe_row(i):
-                    candidate = n_star < self.beta * self.n0   # free surface if the second test agrees
-                    sums = self.ppe_row_sums(i, ti.static(self.wall_source) or t != WALL, candidate)
-                    if candidate and self.sparse_neighbourhood(sums):
-                        surface = 1
-                    else:
-                        inside = 1
-                        b = self.ppe_source(i, t, n_star, sums.rate, dt)
+                candidate = n_star < self.beta * self.n0   # free surface if the second test agrees
+                sums = self.ppe_row_sums(i, ti.static(self.wall_source) or t != WALL, candidate)
+                if candidate and self.sparse_neighbourhood(sums):
+                    surface = 1
+                else:
+                    inside = 1
+                    b = self.ppe_source(i, t, n_star, sums.rate, dt)
+            elif t == DUMMY:
+                n_star = self.number_density_at(i)
             self.number_density[i] = n_star
             self.is_surface[i] = surface
             self.in_system[i] = inside
