@@ -528,12 +528,12 @@ class MPSFluid:
                 t = self.ps.type[i]
                 if t == WALL or t == DUMMY:
                     self.ps.pressure[i] = self.extrapolated_wall_pressure(i)
-        if ti.static(not self.cmps_gradient and not self.consistent_gradient):   # phat: standard gradient only
-            for i in range(self.ps.n):
-                self.p_hat[i] = self.local_minimum(i, self.ps.pressure)
         self.max_speed_sq[None] = 0.0
         for i in range(self.ps.n):
             if self.moves_freely(i):
+                if ti.static(not self.cmps_gradient and not self.consistent_gradient):
+                    # phat_i of the standard gradient, in the same task (only i's own phat enters its gradient)
+                    self.p_hat[i] = self.local_minimum(i, self.ps.pressure)
                 u = self.vel_star[i] - dt / self.density_of(i) * self.pressure_gradient(i, self.ps.pressure, self.p_hat)
                 self.ps.vel[i] = u
             elif self.ps.type[i] != GHOST:
