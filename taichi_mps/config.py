@@ -86,7 +86,7 @@ class FluidConfig:
 
 @dataclass(frozen=True)
 class PressureSolverConfig:
-    method: Literal["pcg", "direct", "amg", "auto"] = "auto"   # auto: amg from 160k particles on the CPU when pyamg is installed (the extra "amg"), else pcg
+    method: Literal["pcg", "direct", "amg", "auto"] = "auto"   # auto: pcg (deflated from 30k particles on the CPU; it beats amg up to 300k)
     tolerance: float = _num(1.0e-8, gt=0.0, lt=1.0, doc="relative residual |b-Ax|/|b|")
     max_iterations: int = _num(2000, ge=1)
     warm_start: bool = True
@@ -94,6 +94,8 @@ class PressureSolverConfig:
     mic_tau: float = _num(0.995, ge=0.0, le=1.0, doc="MIC(0) modification: share of the dropped fill moved "
                           "onto the diagonal (0: IC(0))")
     amg_rebuild_every: int = _num(5, ge=1, doc="amg: steps between rebuilds of the multigrid hierarchy")
+    deflation_block: Union[Literal["auto"], int] = "auto"   # pcg with mic on the CPU: subdomain deflation on
+    #   blocks of this many l0 cells a side; 0: off; auto: 6 from 30k particles (DEFLATION_MIN_PARTICLES), else 0
 
 
 @dataclass(frozen=True)
@@ -442,6 +444,17 @@ def _check_case(case: CaseConfig, errors: list[str]):
         elif not amg_available():
             errors.append("mps.pressure_solver.method: 'amg' needs pyamg and scipy, which are not installed "
                           "(pip install -e '.[amg]'), or use 'pcg'")
+    db = m.pressure_solver.deflation_block
+    if isinstance(db, int):
+        if db != 0 and not 2 <= db <= 64:
+            errors.append(f"mps.pressure_solver.deflation_block: must be 'auto', 0 (off) or an integer from 2 to 64 "
+                          f"(l0 cells per block side), got {db}")
+        elif db != 0 and m.pressure_solver.method in ("amg", "direct"):
+            errors.append(f"mps.pressure_solver.deflation_block: deflates the PCG solver; method is "
+                          f"'{m.pressure_solver.method}' (use method pcg or auto, or deflation_block 0)")
+        elif db != 0 and m.pressure_solver.preconditioner != "mic":
+            errors.append("mps.pressure_solver.deflation_block: needs preconditioner mic (MIC(0) in Eisenstat's "
+                          "form), not jacobi; use deflation_block 0 with jacobi")
     if m.radius_laplacian < m.radius_gradient:
         errors.append(f"mps.radius_laplacian: {m.radius_laplacian} must be >= mps.radius_gradient ({m.radius_gradient})")
     t = case.time

@@ -249,7 +249,9 @@ class Simulation:
             m = self.case.mps
             parts.append(f"{self.num_fluid} fluid, {self.num_wall} wall, {self.num_dummy} dummy particles "
                          f"(l0 = {self.l0:g} m, {m.scheme}, PPE {self.solver.method}"
-                         + (" from 'auto'" if m.pressure_solver.method == "auto" else "") + ")")
+                         + (" from 'auto'" if m.pressure_solver.method == "auto" else "")
+                         + (f", deflation on {self.solver.deflation.block} l0 blocks"
+                            if getattr(self.solver, "deflate", False) else "") + ")")
         if self.dem is not None:
             parts.append(f"{self.dem.num_bodies} cylinders (DEM sub-step {self.dem.dt_dem:.3g} s)")
         if self.coupling is not None:

@@ -199,7 +199,7 @@ def test_base_cases_are_valid():
     case = case_from_dict(BASE)
     assert isinstance(case, CaseConfig)
     assert case.domain.particle_spacing == 0.005 and case.fluid.blocks[0].x == (0.0, 0.05)
-    assert case.mps.scheme == "cmps-hs" and case.mps.pressure_solver.method == "auto"  # defaults (auto: pcg below 160k particles)
+    assert case.mps.scheme == "cmps-hs" and case.mps.pressure_solver.method == "auto"  # defaults (auto: pcg)
     dem = case_from_dict(mutate(BASE, {"fluid": DELETE, S: [CYL], "gates": [{"x": 0.06, "height": 0.1}]}))
     assert dem.solids.cylinders[0].diameter == 0.02 and dem.gates[0].x == 0.06
     stack = case_from_dict(mutate(BASE, {"fluid": DELETE, S: [{"stack": {"origin": [0.08, 0.0], "diameter": 0.02, "rows": [3, 2]}}]}))

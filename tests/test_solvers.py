@@ -42,12 +42,13 @@ def test_amg_pcg_matches_direct_solver():
         sim.ps.pressure.from_numpy(p)   # the run goes on from the AMG pressure
 
 
-def test_auto_picks_pcg_below_the_threshold():
-    """method: auto resolves by size and arch: a 600-particle column on the CPU gets MIC(0)-PCG."""
-    from taichi_mps.fluid.ppe import AMG_MIN_PARTICLES, resolve_method
+def test_auto_picks_pcg():
+    """method: auto is MIC(0)-PCG at any size and arch (deflated from 30k particles on the CPU, where it beat
+    AMG-PCG up to 300k particles): a 600-particle column and a 1M-particle count alike."""
+    from taichi_mps.fluid.ppe import resolve_method
     case = case_from_dict(small_case(pressure_solver={"method": "auto"}))
-    assert resolve_method(case.mps.pressure_solver, "cpu", 600) == "pcg"
-    assert resolve_method(case.mps.pressure_solver, "cuda", 10 * AMG_MIN_PARTICLES) == "pcg"
+    for arch, n in (("cpu", 600), ("cpu", 10**6), ("cuda", 10**6)):
+        assert resolve_method(case.mps.pressure_solver, arch, n) == "pcg"
 
 
 def test_amg_on_a_gpu_arch_is_refused_with_its_key():
@@ -116,3 +117,79 @@ def _row_products(sim):
         k = cnt[i]
         out[i] -= np.dot(coeff[i, :k], p[nb[i, :k]])
     return out
+
+
+def deep_column(**pressure_solver):
+    """Still column 0.1 m wide, 0.3 m deep at l0 = 5 mm (H/l0 = 60, 1.2k liquid particles)."""
+    return {"domain": {"tank": {"width": 0.1, "height": 0.32}, "particle_spacing": 0.005},
+            "fluid": {"blocks": [{"x": [0.0, 0.1], "y": [0.0, 0.3]}]},
+            "mps": {"pressure_solver": {"method": "pcg", "deflation_block": 0, **pressure_solver}},
+            "time": {"end": 2.0}}
+
+
+def test_deflated_mic_pcg_gives_the_direct_solvers_pressure_in_fewer_iterations():
+    """Subdomain deflation (DEF1, blocks of 4 x 4 l0 cells) on the PPE of a column 60 l0 deep, solved from a
+    zero start to 1e-10: the slowest modes of MIC(0)-PCG (smooth in the blocks, the hydrostatic mode under the
+    free surface) leave the spectrum, so it needs fewer iterations (measured 34 -> 27 here; bound 0.85 x), and it gives the
+    sparse Cholesky pressure to 1e-7 relative like the undeflated solver. Stopped after 3 iterations, the
+    residual it reports is the true |b - A p| / |b| of the pressure it returns (the recovery
+    x = x~ + Z E^-1 Z^T (b - A x~) makes the true residual equal the deflated one)."""
+    from taichi_mps.fluid.ppe import DirectSolver, PCGSolver
+    from taichi_mps.simulation import Simulation
+
+    init_taichi("cpu", "f64", 2)
+    sim = Simulation(case_from_dict(deep_column(tolerance=1e-10)))
+    assert not sim.solver.deflate
+    sim.step()
+    plain = PCGSolver(sim.fluid, 1e-10, 2000, warm_start=False)
+    deflated = PCGSolver(sim.fluid, 1e-10, 2000, warm_start=False, deflation_block=4)
+    it_p, res_p = plain.solve()
+    p_p = sim.ps.pressure.to_numpy()
+    it_d, res_d = deflated.solve()
+    p_d = sim.ps.pressure.to_numpy()
+    assert deflated.deflate and deflated.deflation.ok[None] == 1 and deflated.deflation.num_coarse[None] > 10
+    assert res_p <= 1e-10 and res_d <= 1e-10
+    assert it_d <= 0.85 * it_p, (it_d, it_p)
+    DirectSolver(sim.fluid).solve()
+    ref = sim.ps.pressure.to_numpy()
+    for p in (p_p, p_d):
+        assert np.abs(p - ref).max() < 1e-7 * np.abs(ref).max()
+    short = PCGSolver(sim.fluid, 1e-10, 3, warm_start=False, deflation_block=4)
+    it_s, res_s = short.solve()
+    f = sim.fluid
+    rows = f.in_system.to_numpy().astype(bool)
+    b = f.source.to_numpy()[rows]
+    r = b - _row_products(sim)[rows]
+    assert it_s == 3 and res_s > 1e-6
+    assert abs(res_s - np.linalg.norm(r) / np.linalg.norm(b)) < 1e-6 * res_s
+
+
+def test_deflation_through_the_case_file_steps_like_the_plain_solver():
+    """mps.pressure_solver.deflation_block reaches the solver, and 5 steps with it stay within what the PPE
+    tolerance allows of 5 steps without (largest position difference < 1e-9 l0 at tolerance 1e-10)."""
+    from taichi_mps.simulation import Simulation
+
+    init_taichi("cpu", "f64", 2)
+    pos = {}
+    for block in (0, 4):
+        sim = Simulation(case_from_dict(deep_column(tolerance=1e-10, deflation_block=block)))
+        assert sim.solver.deflate == (block > 0)
+        for _ in range(5):
+            sim.step()
+        pos[block] = sim.ps.pos.to_numpy()
+    assert np.abs(pos[4] - pos[0]).max() < 1e-9 * 0.005
+
+
+def test_deflation_auto_and_bad_values():
+    """deflation_block: auto is off for small systems and DEFLATION_BLOCK from DEFLATION_MIN_PARTICLES; 1, 65,
+    jacobi or a direct solver are refused with the key named."""
+    from taichi_mps.fluid.ppe import DEFLATION_BLOCK, DEFLATION_MIN_PARTICLES, resolve_deflation_block
+    cfg = case_from_dict(small_case()).mps.pressure_solver
+    assert cfg.deflation_block == "auto"
+    assert resolve_deflation_block(cfg, 600) == 0
+    assert resolve_deflation_block(cfg, DEFLATION_MIN_PARTICLES) == DEFLATION_BLOCK > 0
+    for bad in ({"deflation_block": 1}, {"deflation_block": 65}, {"deflation_block": 4, "preconditioner": "jacobi"},
+                {"deflation_block": 4, "method": "direct"}):
+        with pytest.raises(ConfigError) as exc:
+            case_from_dict(small_case(pressure_solver=bad))
+        assert "mps.pressure_solver.deflation_block" in str(exc.value), bad

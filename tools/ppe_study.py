@@ -6,6 +6,7 @@
     python tools/ppe_study.py --forms --sizes 5000 9000 20000 --warmup 30 --systems 5   # MIC(0): textbook
                                                                  # form against Eisenstat's (what runs)
     python tools/ppe_study.py --taus 0.97 0.99 0.995 0.998 --sizes 5000 9000 20000 40000 --warmup 20 --systems 15
+    python tools/ppe_study.py --deflation 4 6 8 --sizes 9000 20000 40000 80000 --warmup 20 --systems 3 --repeats 3
     python tools/ppe_study.py --taus 0.97 0.995 --case cases/dam_break_cylinders.yaml --set coupling.model=two_fluid
 
 Runs the dam break of cases/dam_break.yaml (CMPS-HS, PCG to 1e-8, 1 thread) for ``--warmup`` steps, then
@@ -266,11 +267,12 @@ def race(spacing: float, warmup: int, steps: int, repeats: int = 3, ages=(1, 5),
     with this step's hierarchy, solve with the hierarchy of ``age`` steps earlier), each timed ``repeats``
     times interleaved from the same warm start; the minimum of each is kept (the machine is shared)."""
     from taichi_mps.config import load_case
-    from taichi_mps.fluid.ppe import AMGSolver
+    from taichi_mps.fluid.ppe import DEFLATION_BLOCK, AMGSolver, PCGSolver
     from taichi_mps.simulation import Simulation
 
     case = load_case(ROOT / "cases" / "dam_break.yaml",
-                     [f"domain.particle_spacing={spacing}", f"mps.scheme={scheme}", "backend.threads=1"])
+                     [f"domain.particle_spacing={spacing}", f"mps.scheme={scheme}", "backend.threads=1",
+                      "mps.pressure_solver.method=pcg", "mps.pressure_solver.deflation_block=0"])
     sim = Simulation(case)
     for _ in range(warmup):
         sim.step()
@@ -278,6 +280,7 @@ def race(spacing: float, warmup: int, steps: int, repeats: int = 3, ages=(1, 5),
     orig = mic.solve
     cfg = case.mps.pressure_solver
     amg = AMGSolver(sim.fluid, cfg.tolerance, cfg.max_iterations, True)
+    deflated = PCGSolver(sim.fluid, cfg.tolerance, cfg.max_iterations, True, deflation_block=DEFLATION_BLOCK)
     ps = sim.ps
     rows, past = [], []
 
@@ -288,12 +291,15 @@ def race(spacing: float, warmup: int, steps: int, repeats: int = 3, ages=(1, 5),
 
     def wrapped():
         x0 = ps.pressure.to_numpy()
-        rec = {k: [] for k in ("mic", "transfer", "setup", "amg")}
+        rec = {k: [] for k in ("mic", "mic_deflated", "transfer", "setup", "amg")}
         with (amg.blas.limit(limits=1, user_api="blas") if amg.blas else _null()):
             for _ in range(repeats):
                 ps.pressure.from_numpy(x0)
                 t, (it_mic, _r) = timed(orig)
                 rec["mic"].append(t)
+                ps.pressure.from_numpy(x0)
+                t, (it_def, _r) = timed(deflated.solve)
+                rec["mic_deflated"].append(t)
                 t, (A, b, ins) = timed(amg.matrix)
                 rec["transfer"].append(t)
                 t, _ = timed(lambda: amg._build(A))
@@ -304,7 +310,7 @@ def race(spacing: float, warmup: int, steps: int, repeats: int = 3, ages=(1, 5),
                 rec["amg"].append(t)
             here = (amg.levels, amg.coarse)
             row = {k: min(v) * 1e3 for k, v in rec.items()}
-            row.update({"mic_iterations": it_mic, "amg_iterations": it_amg})
+            row.update({"mic_iterations": it_mic, "mic_deflated_iterations": it_def, "amg_iterations": it_amg})
             for age in ages:
                 if len(past) >= age:
                     amg.levels, amg.coarse = past[-age]
@@ -363,6 +369,55 @@ def race_forms(spacing: float, warmup: int, steps: int, repeats: int = 5, scheme
         row.update({f"{k}_iterations": out[k][0] for k in forms})
         row["eisenstat_checks"] = forms["eisenstat"].true_residual_checks
         row["max_dp_over_p"] = float(np.abs(out["eisenstat"][2] - p_ref).max() / max(np.abs(p_ref).max(), 1e-300))
+        ps.pressure.from_numpy(x0)
+        rows.append(row)
+        return orig()
+
+    sim.solver.solve = wrapped
+    for _ in range(steps):
+        sim.step()
+    sim.solver.solve = orig
+    return sim, {k: float(np.mean([r[k] for r in rows])) for k in rows[-1]}
+
+
+def race_deflation(spacing: float, warmup: int, steps: int, repeats: int, blocks, scheme="cmps-hs"):
+    """Same process, same systems: MIC(0)-PCG (Eisenstat's form) with subdomain deflation on blocks of each
+    size in ``blocks`` (0 = none), each timed ``repeats`` times interleaved from the same warm start, minimum
+    kept; iterations, coarse unknowns and the largest pressure difference from the undeflated solve."""
+    from taichi_mps.config import load_case
+    from taichi_mps.fluid.ppe import PCGSolver
+    from taichi_mps.simulation import Simulation
+
+    case = load_case(ROOT / "cases" / "dam_break.yaml",
+                     [f"domain.particle_spacing={spacing}", f"mps.scheme={scheme}", "backend.threads=1",
+                      "mps.pressure_solver.deflation_block=0"])
+    sim = Simulation(case)
+    for _ in range(warmup):
+        sim.step()
+    cfg = case.mps.pressure_solver
+    solvers = {b: PCGSolver(sim.fluid, cfg.tolerance, cfg.max_iterations, True, deflation_block=b) for b in blocks}
+    ps = sim.ps
+    orig = sim.solver.solve
+    rows = []
+
+    def wrapped():
+        x0 = ps.pressure.to_numpy()
+        rec = {b: [] for b in solvers}
+        out = {}
+        for _ in range(repeats):
+            for b, solver in solvers.items():
+                ps.pressure.from_numpy(x0)
+                t0 = time.perf_counter()
+                it, res = solver.solve()
+                rec[b].append(time.perf_counter() - t0)
+                out[b] = (it, res, ps.pressure.to_numpy())
+        ref = out[min(solvers)][2]
+        row = {}
+        for b, solver in solvers.items():
+            row[f"b{b}_ms"] = min(rec[b]) * 1e3
+            row[f"b{b}_iterations"] = out[b][0]
+            row[f"b{b}_coarse"] = solver.deflation.num_coarse[None] if solver.deflate else 0
+            row[f"b{b}_max_dp_over_p"] = float(np.abs(out[b][2] - ref).max() / max(np.abs(ref).max(), 1e-300))
         ps.pressure.from_numpy(x0)
         rows.append(row)
         return orig()
@@ -436,6 +491,8 @@ def main():
                     "systems in one process (set-up, solve, hierarchy reuse), --systems steps after --warmup")
     ap.add_argument("--forms", action="store_true", help="time MIC(0)-PCG in the textbook form against "
                     "Eisenstat's form (what runs) on the same systems, --systems steps after --warmup")
+    ap.add_argument("--deflation", type=int, nargs="+", help="MIC(0)-PCG with subdomain deflation on blocks of these "
+                    "sizes (l0 cells a side) against none, same systems interleaved (--repeats)")
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--taus", type=float, nargs="+", help="MIC(0) iterations against the modification parameter "
                     "tau on --systems steps after --warmup of --case (default the dam break at each --sizes)")
@@ -459,6 +516,21 @@ def main():
                                                        for t in args.taus), flush=True)
         write_json(args.json, allrows)
         return
+    if args.deflation is not None:
+        blocks = sorted(set(args.deflation) | {0})
+        print(f"{'N':>7} {'rows':>7} " + " ".join(f"{'b' + str(b) + ' it':>7} {'coarse':>6} {'ms':>8} {'dp/p':>7}"
+                                                 for b in blocks) + "  speed-up of each against b0", flush=True)
+        for size in args.sizes:
+            sim, r = race_deflation(spacing_for(size), args.warmup, args.systems, args.repeats, blocks,
+                                    scheme=args.scheme)
+            r["particles"], r["rows"] = sim.ps.n, int(sim.fluid.in_system.to_numpy().sum())
+            allrows[str(size)] = r
+            print(f"{r['particles']:>7} {r['rows']:>7} " + " ".join(
+                f"{r[f'b{b}_iterations']:>7.1f} {r[f'b{b}_coarse']:>6.0f} {r[f'b{b}_ms']:>8.2f} "
+                f"{r[f'b{b}_max_dp_over_p']:>7.0e}" for b in blocks) + "  " +
+                " ".join(f"{r['b0_ms'] / r[f'b{b}_ms']:.2f}" for b in blocks if b), flush=True)
+        write_json(args.json, allrows)
+        return
     if args.forms:
         print(f"{'N':>7} {'rows':>7} {'it':>6} {'it Eis.':>7} {'checks':>6} {'textbook ms':>11} {'Eisenstat ms':>12} "
               f"{'speed-up':>8} {'max dp/p':>9}", flush=True)
@@ -472,13 +544,14 @@ def main():
         write_json(args.json, allrows)
         return
     if args.race:
-        print(f"{'N':>7} {'rows':>7} {'MIC it':>6} {'MIC ms':>8} {'AMG it':>6} {'xfer ms':>8} {'setup ms':>8} "
+        print(f"{'N':>7} {'rows':>7} {'MIC it':>6} {'MIC ms':>8} {'defl it':>7} {'defl ms':>8} {'AMG it':>6} {'xfer ms':>8} {'setup ms':>8} "
               f"{'AMG ms':>8} {'reuse1 it':>9} {'reuse1 ms':>9} {'reuse5 it':>9} {'reuse5 ms':>9}", flush=True)
         for size in args.sizes:
             sim, r = race(spacing_for(size), args.warmup, args.systems, scheme=args.scheme)
             r["particles"], r["rows"] = sim.ps.n, int(sim.fluid.in_system.to_numpy().sum())
             allrows[str(size)] = r
             print(f"{r['particles']:>7} {r['rows']:>7} {r['mic_iterations']:>6.1f} {r['mic']:>8.1f} "
+                  f"{r['mic_deflated_iterations']:>7.1f} {r['mic_deflated']:>8.1f} "
                   f"{r['amg_iterations']:>6.1f} {r['transfer']:>8.1f} {r['setup']:>8.1f} {r['amg']:>8.1f} "
                   f"{r.get('amg_reuse1_iterations', float('nan')):>9.1f} {r.get('amg_reuse1', float('nan')):>9.1f} "
                   f"{r.get('amg_reuse5_iterations', float('nan')):>9.1f} {r.get('amg_reuse5', float('nan')):>9.1f}",

@@ -15,14 +15,17 @@ k-th neighbour j. Rows outside the system hold p = 0.
 * ``amg``: CG preconditioned with one V(1,1)-cycle of smoothed-aggregation algebraic multigrid (pyamg,
   Vanek, Mandel & Brezina 1996) on the host; the hierarchy is rebuilt every ``amg_rebuild_every`` steps and
   used as a fixed SPD preconditioner in between. Optional extra ``amg`` (pyamg, scipy).
-* ``auto``: ``amg`` from ``AMG_MIN_PARTICLES`` (160k) particles up when pyamg is installed and the arch is
-  the CPU, else ``pcg`` (the threshold comes from tools/ppe_study.py --race, README "Performance").
+* ``auto``: ``pcg``, with subdomain deflation (deflation.py) from ``DEFLATION_MIN_PARTICLES`` (30k) particles
+  on the CPU: deflated MIC(0)-PCG beats ``amg`` at every size measured, 150k and 300k included
+  (tools/ppe_study.py --race, README "Performance").
 
 Convergence test: |b - A p| <= tolerance |b| (2-norms over the rows in the system).
 """
 
 import numpy as np
 import taichi as ti
+
+from .deflation import BlockDeflation
 
 ITERATIONS, DONE = 4, 5   # slots of PCGSolver.scalars on the parallel path
 # over-relaxation of the parallel path's multicolour SSOR sweeps: PCG iterations to 1e-8 on the dam break
@@ -57,7 +60,7 @@ class PCGSolver:
 
     def __init__(self, fluid, tolerance: float, max_iterations: int, warm_start: bool = True,
                  serial: bool = True, preconditioner: str = "mic", mic_tau: float = 0.995, eisenstat: bool = True,
-                 sgs_omega: float = SGS_OMEGA):
+                 sgs_omega: float = SGS_OMEGA, deflation_block: int = 0):
         self.f = fluid
         self.ps = fluid.ps
         n = self.ps.n
@@ -76,6 +79,7 @@ class PCGSolver:
         self.mic_tau = float(mic_tau)
         self.eisenstat = bool(eisenstat) and self.mic    # MIC(0)-PCG in Eisenstat's form (_solve_eisenstat)
         self.true_residual_checks = 0                    # Eisenstat form: |b - A p| evaluations in the last solve
+        self.deflate = self.eisenstat and int(deflation_block) > 0   # subdomain deflation (deflation.py)
         self.sgs_omega = float(sgs_omega)
         g = self.ps.grid_shape   # multicolour SGS: (parity, cells per axis, cells) of each colour
         self.colours = []
@@ -95,6 +99,8 @@ class PCGSolver:
             self.row_mid = ti.field(ti.i32, n)   # first entry after the diagonal
             if self.eisenstat:
                 self.t = ti.field(float, n)      # (P + L^T)^-1 p^: the search direction in x
+            if self.deflate:
+                self.deflation = BlockDeflation(self.ps, deflation_block)
             self.col = ti.field(ti.i32, nnz)
             self.val = ti.field(float, nnz)      # A_qc (negative off-diagonals)
         self.iterations = 0
@@ -277,6 +283,31 @@ class PCGSolver:
             s += y * y
         return s
 
+    @ti.func
+    def deflate_residual(self, m) -> float:
+        """r = P r = r - W E^-1 Z^T r (DEF1's start: Z^T r = 0 afterwards); returns |r|^2."""
+        self.deflation.clear_coarse()
+        for q in range(m):
+            self.deflation.restrict_row(q, self.r[q])
+        self.deflation.solve_coarse()
+        rr = 0.0
+        for q in range(m):
+            self.r[q] -= self.deflation.w_row_product(q)
+            rr += self.r[q] * self.r[q]
+        return rr
+
+    @ti.func
+    def deflation_recover(self, m):
+        """x = x~ + Z E^-1 Z^T (b - A x~): the solution of A x = b from the deflated system's (its residual
+        b - A x is the deflated residual P (b - A x~))."""
+        self.matvec(self.x, self.Ap, m)
+        self.deflation.clear_coarse()
+        for q in range(m):
+            self.deflation.restrict_row(q, self.b[q] - self.Ap[q])
+        self.deflation.solve_coarse()
+        for q in range(m):
+            self.x[q] += self.deflation.z_row_product(q)
+
     @ti.kernel
     def _solve_eisenstat(self, tol: float, max_it: ti.i32, warm: ti.i32) -> ti.types.vector(3, float):
         """MIC(0)-PCG as CG on the split system (Eisenstat 1981, SIAM J. Sci. Stat. Comput. 2, 1-4).
@@ -298,7 +329,12 @@ class PCGSolver:
             it = 0
             checks = 0
             done = 0
+            deflated = 0
             if rr > tol * tol * bb and bb > 0.0:
+                if ti.static(self.deflate):                    # DEF1: r~ = P r = r - W E^-1 Z^T r
+                    deflated = self.deflation.setup(self, m)
+                    if deflated:
+                        rr = self.deflate_residual(m)
                 self.forward_solve(self.r, self.r, m)          # r^ = (P + L)^-1 r
                 rz = 0.0
                 hh = 0.0
@@ -310,6 +346,9 @@ class PCGSolver:
                 ratio2 = rr / hh                                 # (|r| / |r^|)^2, updated at every check
                 beta = 0.0
                 for k in range(max_it):
+                    if ti.static(self.deflate):
+                        if deflated:
+                            self.deflation.clear_coarse()
                     for qq in range(m):                          # p^ = z + beta p^ and t = (P + L^T)^-1 p^
                         q = m - 1 - qq
                         pq_ = self.z[q] + beta * self.p[q]
@@ -318,9 +357,18 @@ class PCGSolver:
                         for e in range(self.row_mid[q], self.row_start[q + 1]):
                             y -= self.val[e] * self.t[self.col[e]]
                         self.t[q] = y * self.pinv[q]
+                        if ti.static(self.deflate):              # g = W^T t as t is produced
+                            if deflated:
+                                self.deflation.restrict_w_row(q, self.t[q])
+                    if ti.static(self.deflate):                  # y = E^-1 W^T t
+                        if deflated:
+                            self.deflation.solve_coarse()
                     pq = 0.0
-                    for q in range(m):                           # s = (P + L)^-1 (p^ + (D - 2P) t), in Ap
+                    for q in range(m):                           # s = (P + L)^-1 (p^ + (D - 2P) t - W y), in Ap
                         y = self.p[q] + (self.d[q] - 2.0 * self.pdiag[q]) * self.t[q]
+                        if ti.static(self.deflate):
+                            if deflated:
+                                y -= self.deflation.w_row_product(q)
                         for e in range(self.row_start[q], self.row_mid[q]):
                             y -= self.val[e] * self.Ap[self.col[e]]
                         self.Ap[q] = y * self.pinv[q]
@@ -346,6 +394,9 @@ class PCGSolver:
                     rz = rz_new
                 if not done:                                     # stopped at max_it: the true residual
                     rr = self.lower_product_norm(self.r, m)
+                if ti.static(self.deflate):                      # x = x~ + Z E^-1 Z^T (b - A x~)
+                    if deflated:
+                        self.deflation_recover(m)
             self.scatter_solution()
             res = 0.0
             if bb > 0.0:
@@ -565,21 +616,14 @@ class DirectSolver:
         return self.iterations, self.residual
 
 
-def amg_available() -> bool:
-    try:
-        import pyamg  # noqa: F401
-        import scipy.sparse  # noqa: F401
-    except ImportError:
-        return False
-    return True
-
-
-# Smallest system (particles) from which AMG-PCG beats MIC(0)-PCG per step (tools/ppe_study.py --race, 1 thread,
-# same systems in one process, hierarchy rebuilt every 5 steps; MIC(0) in Eisenstat's form, tau = 0.995): MIC(0)
-# wins 2.7x at 20k, 1.8x at 40k, 1.45x at 80k and 1.1x at 150k (545 against 600 ms); AMG wins 1.85x at 300k (1.77 against
-# 3.26 s), where its iterations stay at ~16 and MIC(0)'s reach 132 while its sweeps leave the caches (README,
-# "Performance").
-AMG_MIN_PARTICLES = 160_000
+# Subdomain deflation of MIC(0)-PCG (deflation.py) on blocks of DEFLATION_BLOCK l0 cells a side, from this many
+# particles (tools/ppe_study.py --deflation 4 6 8: same systems, interleaved, to 1e-8, 1 thread): the iterations fall
+# from 29 / 37 / 50 / 71 to 22 / 25 / 28 / 29 at 9k / 20k / 40k / 80k (95 -> 30 at 150k, 130 -> 31 at 300k), but
+# the set-up (~1 ms at 9k) and a few W slots per row in every sweep cost more than that saves below ~25k: 0.93x at
+# 9k, 0.91x at 20k, 1.31x at 40k, 1.74x at 80k, 1.9x at 150k, 2.7x at 300k. Against AMG-PCG (--race, hierarchy
+# rebuilt every 5 steps) the deflated MIC(0) wins 1.27x at 150k and 1.33x at 300k, so ``auto`` never picks AMG.
+DEFLATION_MIN_PARTICLES = 30_000
+DEFLATION_BLOCK = 6
 
 
 @ti.data_oriented
@@ -742,12 +786,18 @@ def _dot(a, b) -> float:
 
 
 def resolve_method(cfg, arch: str, num_particles: int) -> str:
-    """mps.pressure_solver.method with 'auto' resolved (see AMG_MIN_PARTICLES)."""
+    """mps.pressure_solver.method with 'auto' resolved: pcg (deflated from DEFLATION_MIN_PARTICLES on the CPU;
+    it beat AMG at every size measured, up to 300k particles)."""
     if cfg.method != "auto":
         return cfg.method
-    if arch == "cpu" and num_particles >= AMG_MIN_PARTICLES and amg_available():
-        return "amg"
     return "pcg"
+
+
+def resolve_deflation_block(cfg, num_particles: int) -> int:
+    """mps.pressure_solver.deflation_block with 'auto' resolved (see DEFLATION_MIN_PARTICLES)."""
+    if cfg.deflation_block != "auto":
+        return int(cfg.deflation_block)
+    return DEFLATION_BLOCK if num_particles >= DEFLATION_MIN_PARTICLES and cfg.preconditioner == "mic" else 0
 
 
 def make_pressure_solver(fluid, cfg, arch: str = "cpu", parallel: bool | None = None):
@@ -763,6 +813,7 @@ def make_pressure_solver(fluid, cfg, arch: str = "cpu", parallel: bool | None = 
         solver = DirectSolver(fluid, cfg.tolerance)
     else:
         solver = PCGSolver(fluid, cfg.tolerance, cfg.max_iterations, cfg.warm_start, serial=not parallel,
-                           preconditioner=cfg.preconditioner, mic_tau=cfg.mic_tau)
+                           preconditioner=cfg.preconditioner, mic_tau=cfg.mic_tau,
+                           deflation_block=resolve_deflation_block(cfg, fluid.ps.n))
     solver.method = method
     return solver

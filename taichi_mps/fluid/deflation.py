@@ -1,0 +1,226 @@
+"""Subdomain deflation of the PPE for MIC(0)-PCG (issue 8: iterations that do not grow with N).
+
+The coarse space Z holds one piecewise-constant vector per block of ``block`` x ``block`` elimination-order
+cells (l0 wide) that contains a row of the system. With W = A Z and the coarse matrix E = Z^T A Z (symmetric
+positive definite when A is), deflated CG (DEF1, Tang, Nabben, Vuik & Erlangga 2009, J. Sci. Comput. 39,
+340-370) runs CG on P A, P = I - W E^-1 Z^T, which has the block-smooth modes (the hydrostatic mode under a free
+surface far above) removed from its spectrum, and recovers x = x~ + Z E^-1 Z^T (b - A x~). The true residual of
+that x equals the deflated residual P (b - A x~), so the stopping test of the solver is unchanged.
+
+Everything here is ``ti.func`` called from the PCG's one serial kernel: the block map, W (a few slots per row),
+E in band storage and its Cholesky factor on the envelope of each row are rebuilt every solve (the matrix changes
+every step); per CG iteration the solver scatters W^T t into the coarse vector, solves with the factor and
+gathers W y, a few slots per row and two triangular sweeps over the coarse rows.
+"""
+import math
+
+import numpy as np
+import taichi as ti
+
+
+@ti.data_oriented
+class BlockDeflation:
+    """Coarse space of blocks of the elimination-order grid; fields sized once from that grid."""
+
+    def __init__(self, ps, block: int):
+        self.ps = ps
+        self.block = int(block)
+        dim = ps.dim
+        self.dim = dim
+        shape = ps.order_shape
+        self.block_shape = tuple(int(math.ceil(s / self.block)) for s in shape)
+        self.num_blocks = int(np.prod(self.block_shape))
+        reach = int(math.floor(ps.search_radius / ps.l0)) + 1        # neighbour cells apart, per axis
+        self.block_reach = (self.block - 1 + reach) // self.block   # neighbour blocks apart, per axis
+        per_axis = 2 * self.block_reach + 1
+        self.slots = per_axis ** dim                                 # distinct blocks a row can touch
+        bw = 0                                                       # largest |block key difference| of a pair
+        stride = 1
+        for d in range(dim):
+            bw += self.block_reach * stride
+            stride *= self.block_shape[d]
+        self.bandwidth = bw
+        n = ps.n
+        self.block_of = ti.field(ti.i32, n)                 # coarse index of each ordered row, -1 outside
+        self.w_start = ti.field(ti.i32, n + 1)              # W = A Z in CSR: row q's blocks and values
+        self.w_block = ti.field(ti.i32, n * self.slots)     # in [w_start[q], w_start[q + 1])
+        self.w_val = ti.field(float, n * self.slots)
+        self.coarse_of_key = ti.field(ti.i32, self.num_blocks)
+        self.first = ti.field(ti.i32, self.num_blocks)      # first column of row c of E (its envelope)
+        self.factor = ti.field(float, (self.num_blocks, bw + 1))   # E, then its Cholesky factor: [c, c - b]
+        self.g = ti.field(float, self.num_blocks)           # coarse right-hand side, then solution
+        self.num_coarse = ti.field(ti.i32, ())
+        self.ok = ti.field(ti.i32, ())
+
+    # set-up ---------------------------------------------------------------------------------------
+    @ti.func
+    def block_key(self, i):
+        """Row-major key of the block holding particle i's elimination-order cell (ps.order_key)."""
+        k = self.ps.order_key[i]
+        key = 0
+        stride = 1
+        for d in ti.static(range(self.dim)):
+            c = k % self.ps.order_shape[d]
+            k = k // self.ps.order_shape[d]
+            key += (c // self.block) * stride
+            stride *= self.block_shape[d]
+        return key
+
+    @ti.func
+    def number_blocks(self, solver, m):
+        """block_of[q]: compact coarse index (ascending block key) of each row in the system, -1 for the
+        identity rows (free surface, dummies); returns the number of coarse unknowns."""
+        for key in range(self.num_blocks):
+            self.coarse_of_key[key] = -1
+        for q in range(m):
+            if solver.f.in_system[self.ps.order[q]]:
+                self.coarse_of_key[self.block_key(self.ps.order[q])] = 0
+        k = 0
+        for key in range(self.num_blocks):
+            if self.coarse_of_key[key] == 0:
+                self.coarse_of_key[key] = k
+                k += 1
+        for q in range(m):
+            c = -1
+            if solver.f.in_system[self.ps.order[q]]:
+                c = self.coarse_of_key[self.block_key(self.ps.order[q])]
+            self.block_of[q] = c
+        return k
+
+    @ti.func
+    def slot_of(self, base, b, end):
+        """Position of block b in the row's entries [base, end), end if absent."""
+        s = base
+        while s < end and self.w_block[s] != b:
+            s += 1
+        return s
+
+    @ti.func
+    def assemble_coarse(self, solver, m, k):
+        """W = A Z row by row and E = Z^T W in band storage (lower triangle, factor[c, c - b])."""
+        for c in range(k):
+            self.first[c] = c
+            for o in range(self.bandwidth + 1):
+                self.factor[c, o] = 0.0
+        end = 0
+        for q in range(m):
+            base = end
+            self.w_start[q] = base
+            c = self.block_of[q]
+            if c >= 0:
+                self.w_block[base] = c                         # first entry: the row's own block, A_qq
+                self.w_val[base] = solver.d[q]
+                end = base + 1
+                last_b = c                                     # the columns come in cell order: runs of a block
+                last_s = base
+                for e in range(solver.row_start[q], solver.row_start[q + 1]):
+                    b = self.block_of[solver.col[e]]
+                    if b != last_b:
+                        last_b = b
+                        last_s = self.slot_of(base, b, end)
+                        if last_s == end:
+                            self.w_block[end] = b
+                            self.w_val[end] = 0.0
+                            end += 1
+                    self.w_val[last_s] += solver.val[e]
+                for s in range(base, end):
+                    b = self.w_block[s]
+                    if b <= c and c - b <= self.bandwidth:   # always inside the band (bandwidth bound)
+                        self.factor[c, c - b] += self.w_val[s]
+                        self.first[c] = ti.min(self.first[c], b)
+        self.w_start[m] = end
+
+    @ti.func
+    def cholesky(self, k) -> ti.i32:
+        """E = L L^T on each row's envelope [first[c], c] (the fill stays inside it); 0 if E is not SPD."""
+        ok = 1
+        for c in range(k):
+            fc = self.first[c]
+            for b in range(fc, c):
+                s = self.factor[c, c - b]
+                for l in range(ti.max(fc, self.first[b]), b):
+                    s -= self.factor[c, c - l] * self.factor[b, b - l]
+                self.factor[c, c - b] = s / self.factor[b, 0]
+            s = self.factor[c, 0]
+            for l in range(fc, c):
+                s -= self.factor[c, c - l] * self.factor[c, c - l]
+            if s <= 0.0:
+                ok = 0
+                s = 1.0
+            self.factor[c, 0] = ti.sqrt(s)
+        return ok
+
+    @ti.func
+    def setup(self, solver, m) -> ti.i32:
+        """Block map, W, E and its factor for the rows the solver gathered; returns 1 when usable."""
+        k = self.number_blocks(solver, m)
+        self.num_coarse[None] = k
+        ok = 0
+        if k > 0:
+            self.assemble_coarse(solver, m, k)
+            ok = self.cholesky(k)
+        self.ok[None] = ok
+        return ok
+
+    # per iteration ---------------------------------------------------------------------------------
+    @ti.func
+    def clear_coarse(self):
+        for c in range(self.num_coarse[None]):
+            self.g[c] = 0.0
+
+    @ti.func
+    def restrict_row(self, q, v):
+        """g += Z^T e_q v (the coarse sum of a vector, one row at a time)."""
+        c = self.block_of[q]
+        if c >= 0:
+            self.g[c] += v
+
+    @ti.func
+    def restrict_w_row(self, q, v):
+        """g += W^T e_q v: (Z^T A t) accumulated as the rows of t are produced."""
+        for s in range(self.w_start[q], self.w_start[q + 1]):
+            self.g[self.w_block[s]] += self.w_val[s] * v
+
+    @ti.func
+    def solve_coarse(self):
+        """g = E^-1 g with the factor: forward then backward substitution on the envelopes."""
+        k = self.num_coarse[None]
+        for c in range(k):
+            s = self.g[c]
+            for l in range(self.first[c], c):
+                s -= self.factor[c, c - l] * self.g[l]
+            self.g[c] = s / self.factor[c, 0]
+        for cc in range(k):
+            c = k - 1 - cc
+            y = self.g[c] / self.factor[c, 0]
+            self.g[c] = y
+            for l in range(self.first[c], c):
+                self.g[l] -= self.factor[c, c - l] * y
+
+    @ti.func
+    def project(self, v: ti.template(), out: ti.template(), m):
+        """out = W E^-1 W^T v over the ordered rows: one pass to restrict, the coarse solve, one pass to
+        prolong (kept out of the solver's sweeps, whose dependency chains they would lengthen)."""
+        self.clear_coarse()
+        for q in range(m):
+            self.restrict_w_row(q, v[q])
+        self.solve_coarse()
+        for q in range(m):
+            out[q] = self.w_row_product(q)
+
+    @ti.func
+    def w_row_product(self, q):
+        """(W y)_q with y = g."""
+        s = 0.0
+        for t in range(self.w_start[q], self.w_start[q + 1]):
+            s += self.w_val[t] * self.g[self.w_block[t]]
+        return s
+
+    @ti.func
+    def z_row_product(self, q):
+        """(Z y)_q with y = g."""
+        s = 0.0
+        c = self.block_of[q]
+        if c >= 0:
+            s = self.g[c]
+        return s
