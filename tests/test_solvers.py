@@ -107,11 +107,11 @@ def test_eisenstat_form_gives_the_textbook_mic_pcg():
 
 
 def _row_products(sim):
-    """(A p)_i for the current pressure, in numpy from the assembled rows (diag, coeff, neighbours)."""
+    """(A p)_i for the current pressure, in numpy (f64) from the assembled rows (diag, coeff, neighbours)."""
     ps, f = sim.ps, sim.fluid
-    p = ps.pressure.to_numpy()
+    p = ps.pressure.to_numpy().astype(np.float64)
     nb, cnt = ps.neighbours.to_numpy(), ps.neighbour_count.to_numpy()
-    coeff, diag = f.coeff.to_numpy(), f.diag.to_numpy()
+    coeff, diag = f.coeff.to_numpy().astype(np.float64), f.diag.to_numpy().astype(np.float64)
     out = diag * p
     for i in range(ps.n):
         k = cnt[i]
@@ -193,3 +193,44 @@ def test_deflation_auto_and_bad_values():
         with pytest.raises(ConfigError) as exc:
             case_from_dict(small_case(pressure_solver=bad))
         assert "mps.pressure_solver.deflation_block" in str(exc.value), bad
+
+
+def test_deflated_solve_in_f32_keeps_its_gain():
+    """In f32 the coarse quantities (W = A Z, E, its factor, the coarse vectors) are kept in f64: W's entries are
+    block sums of Laplacian rows that nearly cancel, and with f32 ones (W != A Z) the deflated solve degrades or
+    stalls (measured on this dam break, 9k particles after 5 steps, to 1e-6 from the warm start: 31 iterations
+    against 24 undeflated; at 20k it did not converge in 2000). With f64 ones it needs 15: the test asks for
+    fewer than 0.8 x the undeflated count, and the reported residual within the tolerance."""
+    from pathlib import Path
+
+    from taichi_mps.config import load_case
+    from taichi_mps.fluid.ppe import PCGSolver
+    from taichi_mps.simulation import Simulation
+
+    init_taichi("cpu", "f32", 2)
+    try:
+        case = load_case(Path(__file__).resolve().parents[1] / "cases" / "dam_break.yaml",
+                         ["domain.particle_spacing=0.00249", "backend.precision=f32",
+                          "mps.pressure_solver.tolerance=1e-6", "mps.pressure_solver.deflation_block=0",
+                          "output.vtu=false", "output.frames.enabled=false"])
+        sim = Simulation(case)
+        for _ in range(5):
+            sim.step()
+        its = {}
+        orig = sim.solver.solve
+
+        def wrapped():
+            p0 = sim.ps.pressure.to_numpy()
+            for block in (0, 4):
+                sim.ps.pressure.from_numpy(p0)
+                solver = PCGSolver(sim.fluid, 1e-6, 500, warm_start=True, deflation_block=block)
+                its[block] = solver.solve()
+            sim.ps.pressure.from_numpy(p0)
+            return orig()
+        sim.solver.solve = wrapped
+        sim.step()
+        (it_p, res_p), (it_d, res_d) = its[0], its[4]
+        assert res_p <= 1e-6 and res_d <= 1e-6
+        assert it_d < 0.8 * it_p, (it_d, it_p)
+    finally:
+        init_taichi("cpu", "f64", 2)

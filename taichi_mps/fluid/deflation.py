@@ -11,6 +11,10 @@ Everything here is ``ti.func`` called from the PCG's one serial kernel: the bloc
 E in band storage and its Cholesky factor on the envelope of each row are rebuilt every solve (the matrix changes
 every step); per CG iteration the solver scatters W^T t into the coarse vector, solves with the factor and
 gathers W y, a few slots per row and two triangular sweeps over the coarse rows.
+
+W, E, its factor and the coarse vectors are f64 at either precision: W's entries are block sums of Laplacian
+rows, which nearly cancel (a row sums to ~0 inside the liquid) and lose their digits in f32; with W != A Z the
+recovered x no longer has the deflated residual, and an f32 dam break at 40k particles diverged in 37 steps.
 """
 import math
 
@@ -44,11 +48,11 @@ class BlockDeflation:
         self.block_of = ti.field(ti.i32, n)                 # coarse index of each ordered row, -1 outside
         self.w_start = ti.field(ti.i32, n + 1)              # W = A Z in CSR: row q's blocks and values
         self.w_block = ti.field(ti.i32, n * self.slots)     # in [w_start[q], w_start[q + 1])
-        self.w_val = ti.field(float, n * self.slots)
+        self.w_val = ti.field(ti.f64, n * self.slots)      # coarse quantities in f64 at either precision
         self.coarse_of_key = ti.field(ti.i32, self.num_blocks)
         self.first = ti.field(ti.i32, self.num_blocks)      # first column of row c of E (its envelope)
-        self.factor = ti.field(float, (self.num_blocks, bw + 1))   # E, then its Cholesky factor: [c, c - b]
-        self.g = ti.field(float, self.num_blocks)           # coarse right-hand side, then solution
+        self.factor = ti.field(ti.f64, (self.num_blocks, bw + 1))   # E, then its Cholesky factor: [c, c - b]
+        self.g = ti.field(ti.f64, self.num_blocks)          # coarse right-hand side, then solution
         self.num_coarse = ti.field(ti.i32, ())
         self.ok = ti.field(ti.i32, ())
 
@@ -109,7 +113,7 @@ class BlockDeflation:
             c = self.block_of[q]
             if c >= 0:
                 self.w_block[base] = c                         # first entry: the row's own block, A_qq
-                self.w_val[base] = solver.d[q]
+                self.w_val[base] = ti.cast(solver.d[q], ti.f64)
                 end = base + 1
                 last_b = c                                     # the columns come in cell order: runs of a block
                 last_s = base
@@ -122,7 +126,7 @@ class BlockDeflation:
                             self.w_block[end] = b
                             self.w_val[end] = 0.0
                             end += 1
-                    self.w_val[last_s] += solver.val[e]
+                    self.w_val[last_s] += ti.cast(solver.val[e], ti.f64)
                 for s in range(base, end):
                     b = self.w_block[s]
                     if b <= c and c - b <= self.bandwidth:   # always inside the band (bandwidth bound)
@@ -137,7 +141,7 @@ class BlockDeflation:
         for c in range(k):
             fc = self.first[c]
             for b in range(fc, c):
-                s = self.factor[c, c - b]
+                s = self.factor[c, c - b]   # f64 (the factor's type)
                 for l in range(ti.max(fc, self.first[b]), b):
                     s -= self.factor[c, c - l] * self.factor[b, b - l]
                 self.factor[c, c - b] = s / self.factor[b, 0]
@@ -173,20 +177,21 @@ class BlockDeflation:
         """g += Z^T e_q v (the coarse sum of a vector, one row at a time)."""
         c = self.block_of[q]
         if c >= 0:
-            self.g[c] += v
+            self.g[c] += ti.cast(v, ti.f64)
 
     @ti.func
     def restrict_w_row(self, q, v):
         """g += W^T e_q v: (Z^T A t) accumulated as the rows of t are produced."""
+        vv = ti.cast(v, ti.f64)
         for s in range(self.w_start[q], self.w_start[q + 1]):
-            self.g[self.w_block[s]] += self.w_val[s] * v
+            self.g[self.w_block[s]] += self.w_val[s] * vv
 
     @ti.func
     def solve_coarse(self):
         """g = E^-1 g with the factor: forward then backward substitution on the envelopes."""
         k = self.num_coarse[None]
         for c in range(k):
-            s = self.g[c]
+            s = self.g[c]   # f64
             for l in range(self.first[c], c):
                 s -= self.factor[c, c - l] * self.g[l]
             self.g[c] = s / self.factor[c, 0]
@@ -210,17 +215,17 @@ class BlockDeflation:
 
     @ti.func
     def w_row_product(self, q):
-        """(W y)_q with y = g."""
-        s = 0.0
+        """(W y)_q with y = g, in the solver's precision."""
+        s = ti.cast(0.0, ti.f64)
         for t in range(self.w_start[q], self.w_start[q + 1]):
             s += self.w_val[t] * self.g[self.w_block[t]]
-        return s
+        return ti.cast(s, float)
 
     @ti.func
     def z_row_product(self, q):
-        """(Z y)_q with y = g."""
-        s = 0.0
+        """(Z y)_q with y = g, in the solver's precision."""
+        s = ti.cast(0.0, ti.f64)
         c = self.block_of[q]
         if c >= 0:
             s = self.g[c]
-        return s
+        return ti.cast(s, float)
