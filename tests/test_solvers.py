@@ -97,13 +97,17 @@ def test_eisenstat_form_gives_the_textbook_mic_pcg():
         assert np.abs(p - ref).max() < 1e-7 * np.abs(ref).max()
     short = PCGSolver(sim.fluid, 1e-10, 5, warm_start=False, eisenstat=True)
     it_s, res_s = short.solve()
+    assert it_s == 5 and res_s > 1e-6
+    assert abs(res_s - _true_residual(sim)) < 1e-6 * res_s
+    sim.ps.pressure.from_numpy(p0)
+
+
+def _true_residual(sim) -> float:
+    """|b - A p| / |b| over the rows in the system, for the current pressure (numpy, f64)."""
     f = sim.fluid
     rows = f.in_system.to_numpy().astype(bool)
-    b = f.source.to_numpy()[rows]
-    r = b - _row_products(sim)[rows]
-    assert it_s == 5 and res_s > 1e-6
-    assert abs(res_s - np.linalg.norm(r) / np.linalg.norm(b)) < 1e-6 * res_s
-    sim.ps.pressure.from_numpy(p0)
+    b = f.source.to_numpy().astype(np.float64)[rows]
+    return float(np.linalg.norm(b - _row_products(sim)[rows]) / np.linalg.norm(b))
 
 
 def _row_products(sim):
@@ -156,12 +160,8 @@ def test_deflated_mic_pcg_gives_the_direct_solvers_pressure_in_fewer_iterations(
         assert np.abs(p - ref).max() < 1e-7 * np.abs(ref).max()
     short = PCGSolver(sim.fluid, 1e-10, 3, warm_start=False, deflation_block=4)
     it_s, res_s = short.solve()
-    f = sim.fluid
-    rows = f.in_system.to_numpy().astype(bool)
-    b = f.source.to_numpy()[rows]
-    r = b - _row_products(sim)[rows]
     assert it_s == 3 and res_s > 1e-6
-    assert abs(res_s - np.linalg.norm(r) / np.linalg.norm(b)) < 1e-6 * res_s
+    assert abs(res_s - _true_residual(sim)) < 1e-6 * res_s
 
 
 def test_deflation_through_the_case_file_steps_like_the_plain_solver():

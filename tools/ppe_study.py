@@ -333,100 +333,100 @@ def race(spacing: float, warmup: int, steps: int, repeats: int = 3, ages=(1, 5),
     return sim, {k: float(np.mean([r[k] for r in rows if k in r])) for k in keys}
 
 
-def race_forms(spacing: float, warmup: int, steps: int, repeats: int = 5, scheme="cmps-hs"):
-    """Same process, same systems: MIC(0)-PCG in the textbook form (matrix product + two triangular sweeps
-    per iteration) against Eisenstat's form (two sweeps, no product; what runs), each timed ``repeats``
-    times interleaved from the same warm start; minimum kept. Also the largest pressure difference."""
+def warm_dam_break(spacing: float, scheme: str, warmup: int, extra=()):
+    """The dam break of cases/dam_break.yaml at this spacing and scheme (1 thread), stepped ``warmup`` times."""
     from taichi_mps.config import load_case
-    from taichi_mps.fluid.ppe import PCGSolver
     from taichi_mps.simulation import Simulation
 
     case = load_case(ROOT / "cases" / "dam_break.yaml",
-                     [f"domain.particle_spacing={spacing}", f"mps.scheme={scheme}", "backend.threads=1"])
+                     [f"domain.particle_spacing={spacing}", f"mps.scheme={scheme}", "backend.threads=1", *extra])
     sim = Simulation(case)
     for _ in range(warmup):
         sim.step()
-    cfg = case.mps.pressure_solver
-    forms = {"textbook": PCGSolver(sim.fluid, cfg.tolerance, cfg.max_iterations, True, eisenstat=False),
-             "eisenstat": PCGSolver(sim.fluid, cfg.tolerance, cfg.max_iterations, True, eisenstat=True)}
-    ps = sim.ps
+    return sim
+
+
+def mean_over_solves(sim, steps: int, measure):
+    """Step ``sim`` ``steps`` times; before each step's own solve, ``measure()`` returns a dict of figures for the
+    system just assembled. Returns their means."""
     orig = sim.solver.solve
     rows = []
 
     def wrapped():
-        x0 = ps.pressure.to_numpy()
-        rec = {k: [] for k in forms}
-        out = {}
-        for _ in range(repeats):
-            for name, solver in forms.items():
-                ps.pressure.from_numpy(x0)
-                t0 = time.perf_counter()
-                it, res = solver.solve()
-                rec[name].append(time.perf_counter() - t0)
-                out[name] = (it, res, ps.pressure.to_numpy())
-        p_ref = out["textbook"][2]
-        row = {f"{k}_ms": min(v) * 1e3 for k, v in rec.items()}
-        row.update({f"{k}_iterations": out[k][0] for k in forms})
-        row["eisenstat_checks"] = forms["eisenstat"].true_residual_checks
-        row["max_dp_over_p"] = float(np.abs(out["eisenstat"][2] - p_ref).max() / max(np.abs(p_ref).max(), 1e-300))
-        ps.pressure.from_numpy(x0)
-        rows.append(row)
+        rows.append(measure())
         return orig()
 
     sim.solver.solve = wrapped
-    for _ in range(steps):
-        sim.step()
-    sim.solver.solve = orig
-    return sim, {k: float(np.mean([r[k] for r in rows])) for k in rows[-1]}
+    try:
+        for _ in range(steps):
+            sim.step()
+    finally:
+        sim.solver.solve = orig
+    return {k: float(np.mean([r[k] for r in rows])) for k in rows[-1]}
+
+
+def solve_interleaved(ps, solvers: dict, repeats: int):
+    """Each solver of ``solvers`` solves the current system ``repeats`` times, interleaved, from the same start
+    (the pressure now in ``ps``, restored afterwards). Returns ({name: best seconds}, {name: (it, res, p)})."""
+    x0 = ps.pressure.to_numpy()
+    rec = {k: [] for k in solvers}
+    out = {}
+    for _ in range(repeats):
+        for name, solver in solvers.items():
+            ps.pressure.from_numpy(x0)
+            t0 = time.perf_counter()
+            it, res = solver.solve()
+            rec[name].append(time.perf_counter() - t0)
+            out[name] = (it, res, ps.pressure.to_numpy())
+    ps.pressure.from_numpy(x0)
+    return {k: min(v) for k, v in rec.items()}, out
+
+
+def race_forms(spacing: float, warmup: int, steps: int, repeats: int = 5, scheme="cmps-hs"):
+    """Same process, same systems: MIC(0)-PCG in the textbook form (matrix product + two triangular sweeps
+    per iteration) against Eisenstat's form (two sweeps, no product; what runs), each timed ``repeats``
+    times interleaved from the same warm start; minimum kept. Also the largest pressure difference."""
+    from taichi_mps.fluid.ppe import PCGSolver
+
+    sim = warm_dam_break(spacing, scheme, warmup)
+    cfg = sim.case.mps.pressure_solver
+    forms = {"textbook": PCGSolver(sim.fluid, cfg.tolerance, cfg.max_iterations, True, eisenstat=False),
+             "eisenstat": PCGSolver(sim.fluid, cfg.tolerance, cfg.max_iterations, True, eisenstat=True)}
+
+    def measure():
+        best, out = solve_interleaved(sim.ps, forms, repeats)
+        p_ref = out["textbook"][2]
+        row = {f"{k}_ms": v * 1e3 for k, v in best.items()}
+        row.update({f"{k}_iterations": out[k][0] for k in forms})
+        row["eisenstat_checks"] = forms["eisenstat"].true_residual_checks
+        row["max_dp_over_p"] = float(np.abs(out["eisenstat"][2] - p_ref).max() / max(np.abs(p_ref).max(), 1e-300))
+        return row
+
+    return sim, mean_over_solves(sim, steps, measure)
 
 
 def race_deflation(spacing: float, warmup: int, steps: int, repeats: int, blocks, scheme="cmps-hs"):
     """Same process, same systems: MIC(0)-PCG (Eisenstat's form) with subdomain deflation on blocks of each
     size in ``blocks`` (0 = none), each timed ``repeats`` times interleaved from the same warm start, minimum
     kept; iterations, coarse unknowns and the largest pressure difference from the undeflated solve."""
-    from taichi_mps.config import load_case
     from taichi_mps.fluid.ppe import PCGSolver
-    from taichi_mps.simulation import Simulation
 
-    case = load_case(ROOT / "cases" / "dam_break.yaml",
-                     [f"domain.particle_spacing={spacing}", f"mps.scheme={scheme}", "backend.threads=1",
-                      "mps.pressure_solver.deflation_block=0"])
-    sim = Simulation(case)
-    for _ in range(warmup):
-        sim.step()
-    cfg = case.mps.pressure_solver
+    sim = warm_dam_break(spacing, scheme, warmup, ["mps.pressure_solver.deflation_block=0"])
+    cfg = sim.case.mps.pressure_solver
     solvers = {b: PCGSolver(sim.fluid, cfg.tolerance, cfg.max_iterations, True, deflation_block=b) for b in blocks}
-    ps = sim.ps
-    orig = sim.solver.solve
-    rows = []
 
-    def wrapped():
-        x0 = ps.pressure.to_numpy()
-        rec = {b: [] for b in solvers}
-        out = {}
-        for _ in range(repeats):
-            for b, solver in solvers.items():
-                ps.pressure.from_numpy(x0)
-                t0 = time.perf_counter()
-                it, res = solver.solve()
-                rec[b].append(time.perf_counter() - t0)
-                out[b] = (it, res, ps.pressure.to_numpy())
+    def measure():
+        best, out = solve_interleaved(sim.ps, solvers, repeats)
         ref = out[min(solvers)][2]
         row = {}
         for b, solver in solvers.items():
-            row[f"b{b}_ms"] = min(rec[b]) * 1e3
+            row[f"b{b}_ms"] = best[b] * 1e3
             row[f"b{b}_iterations"] = out[b][0]
             row[f"b{b}_coarse"] = solver.deflation.num_coarse[None] if solver.deflate else 0
             row[f"b{b}_max_dp_over_p"] = float(np.abs(out[b][2] - ref).max() / max(np.abs(ref).max(), 1e-300))
-        ps.pressure.from_numpy(x0)
-        rows.append(row)
-        return orig()
+        return row
 
-    sim.solver.solve = wrapped
-    for _ in range(steps):
-        sim.step()
-    sim.solver.solve = orig
-    return sim, {k: float(np.mean([r[k] for r in rows])) for k in rows[-1]}
+    return sim, mean_over_solves(sim, steps, measure)
 
 
 def tau_scan(case_path, overrides, warmup: int, steps: int, taus):
