@@ -103,6 +103,10 @@ def render_run(run_dir, color_by: str = "pressure", out_dir=None, video=None, fp
             import imageio_ffmpeg  # noqa: F401
         except ImportError:
             raise FramesError(f"--video needs the optional extra 'video': {VIDEO_HINT}") from None
+    for files in (particles, cylinders):   # a missing file stops the command before any renderer or folder exists
+        for f in files:
+            if not (run / f["name"]).is_file():
+                raise FramesError(f"{run / f['name']}: listed in the VTU series but missing")
     case = _load_case(run)
     out = Path(out_dir) if out_dir is not None else run / f"frames_{color_by}"
     if out.exists() and not out.is_dir():
