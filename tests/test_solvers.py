@@ -234,3 +234,22 @@ def test_deflated_solve_in_f32_keeps_its_gain():
         assert it_d < 0.8 * it_p, (it_d, it_p)
     finally:
         init_taichi("cpu", "f64", 2)
+
+
+def test_deflation_beyond_its_capacity_solves_undeflated():
+    """The coarse factor holds ``capacity`` blocks (sized for the liquid, not for the whole search grid with its
+    splash room); a solve that finds more blocks in the system runs plain MIC(0)-PCG (same iterations as the
+    undeflated solver) and still reaches the tolerance."""
+    from taichi_mps.fluid.ppe import PCGSolver
+    from taichi_mps.simulation import Simulation
+
+    init_taichi("cpu", "f64", 2)
+    sim = Simulation(case_from_dict(deep_column(tolerance=1e-10)))
+    sim.step()
+    plain = PCGSolver(sim.fluid, 1e-10, 2000, warm_start=False)
+    small = PCGSolver(sim.fluid, 1e-10, 2000, warm_start=False, deflation_block=4)
+    small.deflation.capacity = 3          # before the first solve compiles it
+    it_p, _ = plain.solve()
+    it_s, res_s = small.solve()
+    assert small.deflation.num_coarse[None] > 3 and small.deflation.ok[None] == 0
+    assert it_s == it_p and res_s <= 1e-10

@@ -49,10 +49,15 @@ class BlockDeflation:
         self.w_start = ti.field(ti.i32, n + 1)              # W = A Z in CSR: row q's blocks and values
         self.w_block = ti.field(ti.i32, n * self.slots)     # in [w_start[q], w_start[q + 1])
         self.w_val = ti.field(ti.f64, n * self.slots)      # coarse quantities in f64 at either precision
+        # coarse unknowns held: the blocks n particles fill at 1.5 x the lattice's density, plus the grid's
+        # perimeter in blocks; the search grid leaves room for splashes far above the tank, so most of its blocks
+        # stay empty. A solve that needs more (a rare scattered state) runs undeflated (ok = 0).
+        perimeter = 2 * sum(int(np.prod(self.block_shape)) // bs for bs in self.block_shape)
+        self.capacity = min(self.num_blocks, int(1.5 * n / self.block ** dim) + perimeter + 16)
         self.coarse_of_key = ti.field(ti.i32, self.num_blocks)
-        self.first = ti.field(ti.i32, self.num_blocks)      # first column of row c of E (its envelope)
-        self.factor = ti.field(ti.f64, (self.num_blocks, bw + 1))   # E, then its Cholesky factor: [c, c - b]
-        self.g = ti.field(ti.f64, self.num_blocks)          # coarse right-hand side, then solution
+        self.first = ti.field(ti.i32, self.capacity)        # first column of row c of E (its envelope)
+        self.factor = ti.field(ti.f64, (self.capacity, bw + 1))   # E, then its Cholesky factor: [c, c - b]
+        self.g = ti.field(ti.f64, self.capacity)            # coarse right-hand side, then solution
         self.num_coarse = ti.field(ti.i32, ())
         self.ok = ti.field(ti.i32, ())
 
@@ -160,7 +165,7 @@ class BlockDeflation:
         k = self.number_blocks(solver, m)
         self.num_coarse[None] = k
         ok = 0
-        if k > 0:
+        if 0 < k <= self.capacity:
             self.assemble_coarse(solver, m, k)
             ok = self.cholesky(k)
         self.ok[None] = ok
