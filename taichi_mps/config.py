@@ -123,6 +123,8 @@ class MPSConfig:
     gradient_correction: bool = False   # corrective matrix on the gradient (GC, Khayyer & Gotoh 2011)
     wall_pressure: Literal["ppe", "extrapolate"] = "ppe"   # extrapolate: wall rows take p from the fluid with
     #                                 dp/dn = rho g.n (Adami, Hu & Adams 2012, MPS form), a Dirichlet value in the PPE
+    gradient_background: Literal["none", "smoothed"] = "none"   # smoothed: the CMPS pair sum of p - P, P a Shepard
+    #                                 smoothing of p over 3.1 l0, plus grad P exactly (deep columns; README)
     surface_detection: Literal["auto", "density", "count", "asymmetry"] = "auto"   # n* < beta n0 alone, or also a
     #                                 neighbour-count (Lee et al. 2011) or asymmetry (Khayyer, Gotoh & Shao 2009)
     #                                 test; auto: density (asymmetry proposed for cmps-hs, README)
@@ -442,6 +444,10 @@ def _check_case(case: CaseConfig, errors: list[str]):
         elif not amg_available():
             errors.append("mps.pressure_solver.method: 'amg' needs pyamg and scipy, which are not installed "
                           "(pip install -e '.[amg]'), or use 'pcg'")
+    if m.gradient_background != "none" and (m.gradient in ("standard", "consistent")
+                                            or (m.gradient == "auto" and m.scheme == "standard")):
+        errors.append(f"mps.gradient_background: '{m.gradient_background}' shifts the CMPS pair sum only "
+                      "(mps.gradient: cmps, or auto with scheme cmps-hs); use 'none' with this gradient")
     if m.radius_laplacian < m.radius_gradient:
         errors.append(f"mps.radius_laplacian: {m.radius_laplacian} must be >= mps.radius_gradient ({m.radius_gradient})")
     t = case.time

@@ -181,7 +181,8 @@ class Simulation:
                               collision=m.collision, variable_density=self._variable_density(),
                               hs_kappa=m.hs_kappa, source_correction=m.source_correction,
                               gradient_correction=m.gradient_correction, wall_pressure=m.wall_pressure,
-                              surface_detection=self._surface_detection())
+                              surface_detection=self._surface_detection(),
+                              gradient_background=m.gradient_background)
         self.solver = make_pressure_solver(self.fluid, m.pressure_solver, case.backend.arch, parallel=self.gpu_paths)
         if case.backend.arch != "cpu":
             from .backend import BackendError

@@ -20,7 +20,7 @@ def _taichi():
     init_taichi("cpu", "f64", 2)
 
 
-def lattice_fluid(nx=24, l0=0.01, scheme="cmps-hs", jitter=0.0, seed=0):
+def lattice_fluid(nx=24, l0=0.01, scheme="cmps-hs", jitter=0.0, seed=0, gradient_background="none"):
     """A square lattice of fluid particles (no walls) and its MPSFluid, neighbour list built."""
     from taichi_mps.fluid.mps import MPSFluid
     from taichi_mps.fluid.particles import ParticleSystem
@@ -33,7 +33,7 @@ def lattice_fluid(nx=24, l0=0.01, scheme="cmps-hs", jitter=0.0, seed=0):
                         3.1 * l0, l0)
     fluid = MPSFluid(ps, density=1000.0, viscosity=1e-6, gravity=(0.0, -9.81), scheme=scheme,
                      radius_gradient=2.1, radius_laplacian=3.1, surface_threshold=0.97, relaxation=0.2,
-                     density_correction=0.0)
+                     density_correction=0.0, gradient_background=gradient_background)
     ps.build_neighbour_list()
     interior = np.all((pos > 5 * l0) & (pos < (nx - 5) * l0), axis=1)
     return ps, fluid, pos, interior
@@ -49,11 +49,14 @@ def test_lattice_constants_match_direct_count():
     assert lam == pytest.approx(lam_expect, rel=1e-14)
 
 
-@pytest.mark.parametrize("scheme", ["cmps-hs", "standard"])
-def test_gradient_of_linear_field_is_exact_on_lattice(scheme):
+@pytest.mark.parametrize("scheme,background", [("cmps-hs", "none"), ("standard", "none"), ("cmps-hs", "smoothed")])
+def test_gradient_of_linear_field_is_exact_on_lattice(scheme, background):
     """Eq. (2) on the full lattice: sum_j w r_ij r_ij^T / r^2 = (n0/d) I and sum_j w r_ij / r^2 = 0,
-    so the gradient of phi = a.x + c is a to round-off, for both gradients (phihat terms cancel)."""
-    ps, fluid, pos, interior = lattice_fluid(scheme=scheme)
+    so the gradient of phi = a.x + c is a to round-off, for both gradients (phihat terms cancel). With the
+    smoothed background (``gradient_background: smoothed``) too: its Shepard field reproduces a linear field at
+    the lattice nodes whose 3.1 l0 neighbourhood is full (5 l0 inside the block), so q = phi - P = 0 there, and
+    its gradient is exact once divided by the lattice factor f."""
+    ps, fluid, pos, interior = lattice_fluid(scheme=scheme, gradient_background=background)
     phi = ti.field(float, ps.n)
     out = ti.Vector.field(2, float, ps.n)
     a = np.array([1.5e3, -2.5e3])

@@ -47,6 +47,25 @@ def test_gradient_of_hydrostatic_field_on_jittered_lattice():
     assert cons["momentum"] > 1e-3 and std["momentum"] > 1e-3
 
 
+def test_smoothed_background_gradient_error_does_not_grow_with_depth():
+    """The deep-column divergence (README "Resolution of a deep column"). p = rho g (D - y) on the lattice block
+    jittered by 2 % of l0, the sampled particles D - 33 l0 to D - 27 l0 deep, D = 36 and 200 l0. The CMPS pair sum's
+    error 2 p_i sum r w / r^2 grows with p, so with the depth in particle spacings: measured 2.18 and 14.1 rho g
+    (asserted: above 1 and at least 5 times larger at D = 200). With ``gradient_background: smoothed`` the pair
+    sum takes p - P (P the Shepard smoothing of p over 3.1 l0, which reproduces a constant exactly, so adding
+    rho g (D' - D) to p changes nothing) and adds grad P: 0.0046 rho g at both depths (asserted: under 0.02,
+    the same at both depths to 1e-6, and under a quarter of the standard gradient's 0.074). Its forces no longer
+    sum to zero (grad P is a body force): measured 4.0e-3 of the summed magnitudes over a random field
+    (asserted 1e-4 to 2e-2; the standard gradient 2.0e-2, CMPS 6e-17)."""
+    smoothed = {"gradient_background": "smoothed"}
+    cmps = [gradient_error(0.02, {}, depth=d)["rms"] for d in (36.0, 200.0)]
+    assert cmps[0] > 1.0 and cmps[1] > 5.0 * cmps[0]
+    bg = [gradient_error(0.02, smoothed, depth=d) for d in (36.0, 200.0)]
+    assert bg[0]["rms"] < 0.02 and bg[1]["rms"] == pytest.approx(bg[0]["rms"], rel=1e-6)
+    assert bg[0]["rms"] < 0.25 * gradient_error(0.02, {"gradient": "standard"})["rms"]
+    assert 1e-4 < bg[0]["momentum"] < 2e-2
+
+
 @pytest.mark.parametrize("detection", ["density", "count", "asymmetry"])
 def test_surface_detection_of_an_expanded_block(detection):
     """A 16 x 16 lattice block stretched by 2 % (n* = 0.944 n0 < beta n0 = 0.97 n0 in the middle, where the

@@ -20,7 +20,9 @@ Choices (documented in the README):
     ``source_correction='ecs'`` (Khayyer & Gotoh 2011), ``gradient_correction`` and ``gradient='consistent'``
     (corrective matrix), ``wall_pressure='extrapolate'`` (Adami et al. 2012: wall rows Dirichlet at the
     value extrapolated with dp/dn = rho g.n after the last solve), ``surface_detection`` 'count' / 'asymmetry'
-    (a second test for n* < beta n0; 'asymmetry' is the cmps-hs default).
+    (a second test for n* < beta n0; 'asymmetry' is the cmps-hs default), ``gradient_background='smoothed'``
+    (the CMPS pair sum of p - P with P a smoothed copy of p, plus the exact gradient of P; README "Resolution
+    of a deep column").
   * Negative pressure is clipped to 0 in the gradient (not in the stored solution).
   * Dummy particles count in n only; wall particles take part in the PPE and in the free-surface test.
   * Particle roles (not types) decide what a particle does: ``moves_freely`` (fluid, and the solid
@@ -68,6 +70,15 @@ def lattice_count(radius: float, d: int = 2) -> int:
     return int(len(lattice_offsets(radius, d)[1]))
 
 
+def background_lattice_factor(radius: float, d: int = 2) -> float:
+    """f = -sum_k s_k W'(s_k) / (d sum_k W(s_k)) for the background kernel W(s) = (1 - s^2)^2, s = r/radius, the
+    node itself in sum W: on the full lattice the Shepard field of a linear field has f times its gradient at a
+    node (1 in the continuum limit). The smoothed background divides its gradient by f."""
+    _, r = lattice_offsets(radius, d)
+    s = r / radius
+    return float(np.sum(4.0 * s * s * (1.0 - s * s)) / (d * (1.0 + np.sum((1.0 - s * s) ** 2))))
+
+
 def flat_surface_asymmetry(radius: float, d: int = 2) -> float:
     """|sum_j (r_ij/r) w_ij| / n0 at re = ``radius`` for the top row of a half lattice (a flat free
     surface): the reference of the asymmetry surface test."""
@@ -85,7 +96,7 @@ class MPSFluid:
                  relaxation: float, density_correction: float, wall_source: bool = False, collision=None,
                  gradient: str = "auto", source: str = "auto", variable_density: bool = False,
                  hs_kappa: bool = False, source_correction: str = "fixed", gradient_correction: bool = False,
-                 wall_pressure: str = "ppe", surface_detection: str = "density"):
+                 wall_pressure: str = "ppe", surface_detection: str = "density", gradient_background: str = "none"):
         self.ps = ps
         d = ps.dim
         l0 = ps.l0
@@ -113,6 +124,10 @@ class MPSFluid:
         self.gradient_correction = bool(gradient_correction) or self.consistent_gradient
         self.wall_extrapolate = wall_pressure == "extrapolate"
         self.surface_detection = surface_detection
+        # deep-column cure (README "Resolution of a deep column"): the CMPS pair sum of p - P, P smoothed p
+        self.bg_smoothed = gradient_background == "smoothed" and self.cmps_gradient
+        self.re_bg = radius_laplacian * l0                          # the neighbour list's reach
+        self.bg_factor = background_lattice_factor(radius_laplacian, d)
         self.count0 = lattice_count(radius_laplacian, d)          # neighbours within re_lap on the lattice
         self.asym_flat = flat_surface_asymmetry(radius_laplacian, d)   # |a| of a flat free-surface row
         self.collision = collision is not None and collision.enabled
@@ -133,6 +148,9 @@ class MPSFluid:
         self.coeff = ti.field(float, (n, K))      # off-diagonal magnitudes: A_ij = -coeff
         self.p_hat = ti.field(float, n)
         self.max_speed_sq = ti.field(float, ())
+        if self.bg_smoothed:
+            self.bg_p = ti.field(float, n)              # P(r_i) [Pa]
+            self.bg_grad = ti.Vector.field(d, float, n)  # grad P(r_i) [Pa/m]
         self.variable_density = bool(variable_density)
         if self.variable_density:
             self.density = ti.field(float, n)     # rho_i [kg/m^3]; set by the coupling model
@@ -231,8 +249,20 @@ class MPSFluid:
         (phihat_i + phihat_j) with phihat the neighbourhood minimum; for any linear field that
         bracket is constant and the gradient vanishes (it is the gradient of phi - phihat), so a
         still column gets no support. We subtract no local minimum (only the clip at 0), which keeps
-        the antisymmetry and is exact for linear fields on the lattice. ``phi_hat`` is unused here."""
-        return self._pair_gradient(i, phi, ti.max(phi[i], 0.0))
+        the antisymmetry and is exact for linear fields on the lattice. ``phi_hat`` is unused here.
+
+        Off the lattice the sum carries 2 phi_i sum_j r_ij w_ij / |r_ij|^2, which grows with phi, so with the depth
+        in particle spacings. With ``gradient_background='smoothed'`` the pair sum takes q = phi - P, P the smoothed
+        background (``background_at``, built first), and adds grad P(r_i) exactly:
+        (d/n0) sum_j (q_i + q_j) r_ij w_ij / |r_ij|^2 + grad P(r_i); the error becomes 2 q_i sum r w / r^2, q_i of
+        the order of the pressure change over 3 l0 whatever the depth. The pair part stays antisymmetric;
+        grad P is a body force, so the pressure forces no longer sum to zero (they sum to sum_i grad P_i)."""
+        g = ti.Vector.zero(float, self.dim)
+        if ti.static(self.bg_smoothed):
+            g = self._pair_gradient_shifted(i, phi, ti.max(phi[i], 0.0) - self.bg_p[i]) + self.bg_grad[i]
+        else:
+            g = self._pair_gradient(i, phi, ti.max(phi[i], 0.0))
+        return g
 
     @ti.func
     def gradient_consistent(self, i, phi: ti.template()):
@@ -254,6 +284,61 @@ class MPSFluid:
                 if w > 0.0:
                     g += (ti.max(phi[j], 0.0) + offset) * rij * (w / r2)
         return self.grad_coeff * g
+
+    @ti.func
+    def _pair_gradient_shifted(self, i, phi: ti.template(), offset):
+        """(d/n0) sum_j (phi_j - P_j + offset) r_ij w_ij / |r_ij|^2, phi_j clipped >= 0, P the smoothed background."""
+        g = ti.Vector.zero(float, self.dim)
+        for k in range(self.ps.neighbour_count[i]):
+            j = self.ps.neighbours[i, k]
+            if self.in_pressure_field(j):
+                rij = self.ps.pos[j] - self.ps.pos[i]
+                r2 = rij.norm_sqr()
+                w = weight(ti.sqrt(r2), self.re_n)
+                if w > 0.0:
+                    g += (ti.max(phi[j], 0.0) - self.bg_p[j] + offset) * rij * (w / r2)
+        return self.grad_coeff * g
+
+    @ti.func
+    def background_at(self, i, phi: ti.template()):
+        """P(r_i) = sum_k W_ik phi_k / sum_k W_ik (Shepard, W = (1 - r^2/R^2)^2, R = re_lap, over the fluid/wall
+        particles k within R, i itself included, phi clipped >= 0) into bg_p, and the exact gradient of that field
+        at r_i, grad P = sum_k grad W_ik (phi_k - P_i) / sum_k W_ik, divided by the lattice factor f
+        (``background_lattice_factor``: exact for a linear field on the lattice), into bg_grad."""
+        num = ti.max(phi[i], 0.0)
+        den = 1.0
+        dnum = ti.Vector.zero(float, self.dim)
+        dden = ti.Vector.zero(float, self.dim)
+        inv_r2 = 1.0 / (self.re_bg * self.re_bg)
+        for k in range(self.ps.neighbour_count[i]):
+            j = self.ps.neighbours[i, k]
+            if self.in_pressure_field(j):
+                rij = self.ps.pos[j] - self.ps.pos[i]
+                s2 = rij.norm_sqr() * inv_r2
+                if s2 < 1.0:
+                    w = (1.0 - s2) * (1.0 - s2)
+                    dw = 4.0 * (1.0 - s2) * inv_r2 * rij   # d/dr_i of (1 - |r_j - r_i|^2/R^2)^2
+                    pj = ti.max(phi[j], 0.0)
+                    num += w * pj
+                    den += w
+                    dnum += dw * pj
+                    dden += dw
+        P = num / den
+        self.bg_p[i] = P
+        self.bg_grad[i] = (dnum - P * dden) / (den * self.bg_factor)
+
+    @ti.func
+    def build_background(self, phi: ti.template()):
+        """The smoothed background of phi on every fluid/wall particle (``gradient_background='smoothed'``)."""
+        for i in range(self.ps.n):
+            if self.moves_freely(i):
+                self.background_at(i, phi)
+            elif self.in_pressure_field(i):
+                self.bg_p[i] = ti.max(phi[i], 0.0)   # wall rows: P = p (their Shepard sum would miss the dummies)
+                self.bg_grad[i] = ti.Vector.zero(float, self.dim)
+            else:
+                self.bg_p[i] = 0.0
+                self.bg_grad[i] = ti.Vector.zero(float, self.dim)
 
     @ti.func
     def correction_matrix(self, i):
@@ -462,6 +547,8 @@ class MPSFluid:
         if ti.static(not self.cmps_gradient and not self.consistent_gradient):   # phat: standard gradient only
             for i in range(self.ps.n):
                 self.p_hat[i] = self.local_minimum(i, self.ps.pressure)
+        if ti.static(self.bg_smoothed):   # after the wall extrapolation: P reads wall pressures
+            self.build_background(self.ps.pressure)
         self.max_speed_sq[None] = 0.0
         for i in range(self.ps.n):
             if self.moves_freely(i):
@@ -505,6 +592,8 @@ class MPSFluid:
     def eval_gradient(self, phi: ti.template(), out: ti.template()):
         for i in range(self.ps.n):
             self.p_hat[i] = self.local_minimum(i, phi)
+        if ti.static(self.bg_smoothed):
+            self.build_background(phi)
         for i in range(self.ps.n):
             out[i] = self.pressure_gradient(i, phi, self.p_hat)
 
