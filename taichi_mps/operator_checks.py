@@ -152,35 +152,44 @@ def dam_break_misflags(n: int = 20, times=(0.05, 0.1, 0.15, 0.2, 0.25), mps: dic
     return out
 
 
-def wall_slide_error(shift: float, depth: float, mps: dict | None = None, nx: int = 24, ny: int = 8,
-                     l0: float = 0.01) -> dict:
+
+def wall_slide_error(mps: dict | None = None, shifts=(0.0, 0.25, 0.5), depths=(20.0, 180.0), nx: int = 24,
+                     ny: int = 8, l0: float = 0.01) -> dict:
     """Fluid sliding along a floor: an nx x ny lattice block of fluid on 2 wall + 2 dummy rows (the tank's floor),
-    the fluid shifted by ``shift`` l0 along the floor, p = rho g (depth l0 - y) on fluid and wall particles (the
-    hydrostatic field, dummies carry none). Returns ``rms``: RMS |grad p - (0, -rho g)| / (rho g) over the fluid
-    particles of the two rows next to the floor, 5 l0 or more from the block's ends. On the lattice (shift 0)
-    every gradient is exact; sliding by a fraction of l0 breaks the symmetry of the fluid-wall neighbourhoods,
-    and the CMPS pair sum then carries 2 p_i sum r w / r^2 with p_i ~ rho g depth l0."""
+    the fluid shifted by s l0 along the floor for each s in ``shifts``, p = rho g (D l0 - y) on fluid and wall
+    particles for each D in ``depths`` (the hydrostatic field; dummies carry none). Returns {(s, D): RMS
+    |grad p - (0, -rho g)| / (rho g)} over the fluid particles of the two rows next to the floor, 5 l0 or more
+    from the block's ends. On the lattice (s = 0) every gradient is exact; sliding by a fraction of l0 breaks the
+    symmetry of the fluid-wall neighbourhoods, and the CMPS pair sum then carries 2 p_i sum r w / r^2 with
+    p_i ~ rho g D l0. One MPSFluid for all (s, D): one compile."""
     from .fluid.mps import MPSFluid
     from .fluid.particles import ParticleSystem
     from .geometry import DUMMY, WALL
 
     ii, jj = np.meshgrid(np.arange(nx), np.arange(ny), indexing="ij")
-    fluid_pos = np.stack([(ii.ravel() + 0.5 + shift) * l0, (jj.ravel() + 0.5) * l0], 1)
     wx, wy = np.meshgrid(np.arange(-4, nx + 4), np.arange(1, 5), indexing="ij")
     wall_pos = np.stack([(wx.ravel() + 0.5) * l0, -(wy.ravel() - 0.5) * l0], 1)
     wall_type = np.where(wy.ravel() <= 2, WALL, DUMMY).astype(np.int32)
-    pos = np.concatenate([fluid_pos, wall_pos])
-    types = np.concatenate([np.full(len(fluid_pos), FLUID, np.int32), wall_type])
-    ps = ParticleSystem(pos, types, (-10 * l0, -10 * l0), ((nx + 10) * l0, (ny + 10) * l0), 3.1 * l0, l0)
+    types = np.concatenate([np.full(nx * ny, FLUID, np.int32), wall_type])
+
+    def positions(shift):
+        return np.concatenate([np.stack([(ii.ravel() + 0.5 + shift) * l0, (jj.ravel() + 0.5) * l0], 1), wall_pos])
+
+    ps = ParticleSystem(positions(0.0), types, (-10 * l0, -10 * l0), ((nx + 10) * l0, (ny + 10) * l0), 3.1 * l0, l0)
     opts = {"scheme": "cmps-hs", **(mps or {})}
     fluid = MPSFluid(ps, density=RHO, viscosity=0.0, gravity=(0.0, -G), radius_gradient=2.1, radius_laplacian=3.1,
                      surface_threshold=0.97, relaxation=0.2, density_correction=0.0, **opts)
-    ps.build_neighbour_list()
     phi = ti.field(float, ps.n)
     out = ti.Vector.field(2, float, ps.n)
-    phi.from_numpy(np.where(types == DUMMY, 0.0, RHO * G * (depth * l0 - pos[:, 1])))
-    fluid.eval_gradient(phi, out)
-    g = out.to_numpy()
-    rows = (types == FLUID) & (pos[:, 1] < 2 * l0) & (pos[:, 0] > 5 * l0) & (pos[:, 0] < (nx - 5) * l0)
-    err = np.linalg.norm(g[rows] - np.array([0.0, -RHO * G]), axis=1) / (RHO * G)
-    return {"rms": float(np.sqrt(np.mean(err ** 2)))}
+    result = {}
+    for shift in shifts:
+        pos = positions(shift)
+        ps.pos.from_numpy(pos)
+        ps.build_neighbour_list()
+        rows = (types == FLUID) & (pos[:, 1] < 2 * l0) & (pos[:, 0] > 5 * l0) & (pos[:, 0] < (nx - 5) * l0)
+        for depth in depths:
+            phi.from_numpy(np.where(types == DUMMY, 0.0, RHO * G * (depth * l0 - pos[:, 1])))
+            fluid.eval_gradient(phi, out)
+            err = np.linalg.norm(out.to_numpy()[rows] - np.array([0.0, -RHO * G]), axis=1) / (RHO * G)
+            result[(shift, depth)] = float(np.sqrt(np.mean(err ** 2)))
+    return result

@@ -7,7 +7,7 @@ import pytest
 
 from taichi_mps.backend import init_taichi
 from taichi_mps.fluid.mps import hs_lattice_factor
-from taichi_mps.operator_checks import gradient_error, lattice_block, projection_residual
+from taichi_mps.operator_checks import gradient_error, lattice_block, projection_residual, wall_slide_error
 
 
 @pytest.fixture(autouse=True)
@@ -64,6 +64,27 @@ def test_smoothed_background_gradient_error_does_not_grow_with_depth():
     assert bg[0]["rms"] < 0.02 and bg[1]["rms"] == pytest.approx(bg[0]["rms"], rel=1e-6)
     assert bg[0]["rms"] < 0.25 * gradient_error(0.02, {"gradient": "standard"})["rms"]
     assert 1e-4 < bg[0]["momentum"] < 2e-2
+
+
+def test_gradient_error_of_fluid_sliding_along_the_floor():
+    """The mechanism of the deep-column divergence: the fluid next to a wall slides along it (the column drops
+    along the left wall, the surge runs along the floor), so its neighbourhood of wall particles is off the
+    lattice by the slide's fraction of l0 even where the fluid itself is ordered. Hydrostatic p on a 24 x 8 block
+    over 2 wall + 2 dummy rows, shifted by s l0 along the floor, depth D l0 at the floor; RMS gradient error of the
+    two rows next to the floor in rho g (``wall_slide_error``). CMPS: exact at s = 0 (round-off, < 1e-9);
+    at s = 0.5 it is 0.745 rho g at D = 20 and 6.69 at D = 180 (the floor of the l0 = 1.6 mm dam break):
+    2 p_i sum r w / r^2 with p_i ~ rho g D l0, proportional to D (asserted: ratio 9 +- 0.1, as D/20 - small
+    offsets of the sampled rows). ``gradient_background: smoothed``: 0.017-0.022 rho g at every shift and both depths
+    (asserted under 0.03 and depth-independent to 1e-6: P reproduces a constant exactly). Standard gradient:
+    0.024-0.058 (asserted under 0.07)."""
+    cmps = wall_slide_error({})
+    assert cmps[(0.0, 180.0)] < 1e-9
+    assert cmps[(0.5, 180.0)] > 5.0 and cmps[(0.5, 180.0)] / cmps[(0.5, 20.0)] == pytest.approx(9.0, abs=0.1)
+    bg = wall_slide_error({"gradient_background": "smoothed"})
+    std = wall_slide_error({"gradient": "standard"})
+    for shift in (0.0, 0.25, 0.5):
+        assert bg[(shift, 20.0)] < 0.03 and bg[(shift, 180.0)] == pytest.approx(bg[(shift, 20.0)], rel=1e-6), shift
+        assert std[(shift, 180.0)] < 0.07, shift
 
 
 @pytest.mark.parametrize("detection", ["density", "count", "asymmetry"])

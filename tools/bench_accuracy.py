@@ -3,6 +3,7 @@
 
     python tools/bench_accuracy.py                       # a/l0 = 10, 20, 40; both schemes (a few minutes)
     python tools/bench_accuracy.py --n 10 20 40 80 --schemes cmps-hs
+    python tools/bench_accuracy.py --n 20 40 --schemes cmps-hs --mps gradient_background=smoothed
 
 Column a x 2a (a = 0.05 m) against the left wall of a 5a x 2.4a tank. For each run: the surge front
 Z = z/a at the experiment's times T = t sqrt(2g/a) <= 3.5, the relative RMS error against
@@ -27,14 +28,14 @@ os.environ.setdefault("TI_SKIP_VERSION_CHECK", "ON")
 
 
 def front(n: int, scheme: str, T_samples, a: float = 0.05, threads: int = 2, tolerance: float = 1e-8,
-          precision: str = "f64"):
+          precision: str = "f64", mps: dict | None = None):
     """Front Z(T) at l0 = a/n (taichi_mps.validation.surge_front), wall time, steps, particles."""
     from taichi_mps.backend import init_taichi
     from taichi_mps.validation import surge_front
 
     init_taichi("cpu", precision, threads)
     t0 = time.perf_counter()
-    Z, sim = surge_front(a, n, T_samples, {"scheme": scheme, "pressure_solver": {"tolerance": tolerance}},
+    Z, sim = surge_front(a, n, T_samples, {"scheme": scheme, "pressure_solver": {"tolerance": tolerance}, **(mps or {})},
                          threads=threads, return_sim=True, precision=precision)
     return Z, time.perf_counter() - t0, sim.steps, sim.ps.n
 
@@ -45,8 +46,13 @@ def main():
     ap.add_argument("--schemes", nargs="+", default=["cmps-hs", "standard"])
     ap.add_argument("--tolerance", type=float, default=1e-8)
     ap.add_argument("--precisions", nargs="+", default=["f64"], help="f64 and/or f32 (f32: use --tolerance 1e-6)")
+    ap.add_argument("--mps", nargs="*", default=[], metavar="KEY=VALUE",
+                    help="extra mps settings for every run (YAML values), e.g. gradient_background=smoothed")
+    ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--json", default=str(ROOT / "out" / "bench_accuracy.json"))
     args = ap.parse_args()
+    import yaml
+    extra = {k: yaml.safe_load(v) for k, v in (kv.split("=", 1) for kv in args.mps)}
     from taichi_mps.validation import read_martin_moyce, rms_rel
 
     T, Zref = read_martin_moyce()
@@ -58,8 +64,9 @@ def main():
     for scheme, precision in itertools.product(args.schemes, args.precisions):
         runs = []
         for n in sorted(args.n):
-            Z, wall, steps, N = front(n, scheme, T, tolerance=args.tolerance, precision=precision)
-            runs.append({"scheme": scheme, "precision": precision, "a_over_l0": n, "particles": N, "steps": steps,
+            Z, wall, steps, N = front(n, scheme, T, tolerance=args.tolerance, precision=precision, mps=extra,
+                                      threads=args.threads)
+            runs.append({"scheme": scheme, "mps": extra, "precision": precision, "a_over_l0": n, "particles": N, "steps": steps,
                          "wall_s": wall, "Z": Z.tolist(), "rms_rel_vs_experiment": rms_rel(Z, Zref)})
         finest = np.array(runs[-1]["Z"])
         for r in runs:

@@ -45,6 +45,8 @@ VARIANTS = {   # mps keys over the defaults (cmps-hs)
     "count+wall": {"surface_detection": "count", "wall_pressure": "extrapolate"},
     "count+kappa+wall": {"surface_detection": "count", "hs_kappa": True, "wall_pressure": "extrapolate"},
     "count+std-grad": {"surface_detection": "count", "gradient": "standard"},
+    "asymmetry+std-grad": {"surface_detection": "asymmetry", "gradient": "standard"},
+    "asymmetry+smoothed": {"surface_detection": "asymmetry", "gradient_background": "smoothed"},   # deep columns
 }
 
 
