@@ -77,12 +77,12 @@ def projection_residual(mps: dict | None = None, n: int = 24, modes=("compressio
 
 
 def gradient_error(jitter: float, mps: dict | None = None, nx: int = 20, ny: int = 12, depth: float = 36.0,
-                   seed: int = 0) -> dict:
+                   seed: int = 0, random_scale: float = 1e3) -> dict:
     """Hydrostatic p = rho g (depth l0 - y) on an nx x ny lattice block jittered by ``jitter`` l0 (the block
     spans y in [0, ny l0], so the particles sampled, 3 l0 or more inside the block, lie 27-33 l0 deep at the
     defaults). Returns ``rms``: RMS |grad p - (0, -rho g)| / (rho g) over those particles, and ``momentum``:
     |sum_i grad p_i| / sum_i |grad p_i| over the whole block for a random pressure field (0 for an
-    antisymmetric pair sum)."""
+    antisymmetric pair sum; the field is uniform in [0, random_scale] Pa)."""
     l0 = 0.01
     ps, fluid, pos = lattice_block(nx, ny, l0, jitter, seed, mps)
     phi = ti.field(float, ps.n)
@@ -92,7 +92,7 @@ def gradient_error(jitter: float, mps: dict | None = None, nx: int = 20, ny: int
     g = out.to_numpy()
     inner = np.all((pos > 3 * l0) & (pos < np.array([nx, ny]) * l0 - 3 * l0), axis=1)
     err = np.linalg.norm(g[inner] - np.array([0.0, -RHO * G]), axis=1) / (RHO * G)
-    phi.from_numpy(np.random.default_rng(seed + 1).uniform(0, 1e3, ps.n))
+    phi.from_numpy(np.random.default_rng(seed + 1).uniform(0, random_scale, ps.n))
     fluid.eval_gradient(phi, out)
     g = out.to_numpy()
     return {"rms": float(np.sqrt(np.mean(err ** 2))),

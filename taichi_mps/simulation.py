@@ -226,6 +226,8 @@ class Simulation:
         if m.gradient == "auto" and self.coupling_model is not None:
             log.info("coupled scene: mps.gradient auto -> standard (consistent off the lattice; set mps.gradient: "
                      "cmps for the momentum-conserving pair sum)")
+            if m.gradient_background != "none":
+                log.info("mps.gradient_background: %s has no effect with the standard gradient", m.gradient_background)
             return "standard"
         return m.gradient
 

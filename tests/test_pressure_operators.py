@@ -49,18 +49,19 @@ def test_gradient_of_hydrostatic_field_on_jittered_lattice():
 
 def test_smoothed_background_gradient_error_does_not_grow_with_depth():
     """The deep-column divergence (README "Resolution of a deep column"). p = rho g (D - y) on the lattice block
-    jittered by 2 % of l0, the sampled particles D - 33 l0 to D - 27 l0 deep, D = 36 and 200 l0. The CMPS pair sum's
-    error 2 p_i sum r w / r^2 grows with p, so with the depth in particle spacings: measured 2.18 and 14.1 rho g
-    (asserted: above 1 and at least 5 times larger at D = 200). With ``gradient_background: smoothed`` the pair
-    sum takes p - P (P the Shepard smoothing of p over 3.1 l0, which reproduces a constant exactly, so adding
-    rho g (D' - D) to p changes nothing) and adds grad P: 0.0046 rho g at both depths (asserted: under 0.02,
+    jittered by 2 % of l0, the sampled particles D - 33 l0 to D - 27 l0 deep. The CMPS pair sum's error
+    2 p_i sum r w / r^2 grows with p, so with the depth in particle spacings: measured 2.18 and 14.1 rho g at
+    D = 36 and 200 (asserted: above 1 and at least 5 times larger at D = 200). With ``gradient_background:
+    smoothed`` the pair sum takes p - P (P the Shepard smoothing of p over 3.1 l0, which reproduces a constant
+    exactly, tapered to 0 below 30 rho g l0) and adds grad P: 0.0046 rho g at D = 60 and 200 (asserted: under 0.02,
     the same at both depths to 1e-6, and under a quarter of the standard gradient's 0.074). Its forces no longer
-    sum to zero (grad P is a body force): measured 4.0e-3 of the summed magnitudes over a random field
-    (asserted 1e-4 to 2e-2; the standard gradient 2.0e-2, CMPS 6e-17)."""
+    sum to zero where the background is on (grad P is a body force): over a random field in [0, 1e5] Pa
+    (above the taper) 4.0e-3 of the summed magnitudes (asserted 1e-4 to 2e-2; standard gradient 2.0e-2, CMPS
+    6e-18)."""
     smoothed = {"gradient_background": "smoothed"}
     cmps = [gradient_error(0.02, {}, depth=d)["rms"] for d in (36.0, 200.0)]
     assert cmps[0] > 1.0 and cmps[1] > 5.0 * cmps[0]
-    bg = [gradient_error(0.02, smoothed, depth=d) for d in (36.0, 200.0)]
+    bg = [gradient_error(0.02, smoothed, depth=d, random_scale=1e5) for d in (60.0, 200.0)]
     assert bg[0]["rms"] < 0.02 and bg[1]["rms"] == pytest.approx(bg[0]["rms"], rel=1e-6)
     assert bg[0]["rms"] < 0.25 * gradient_error(0.02, {"gradient": "standard"})["rms"]
     assert 1e-4 < bg[0]["momentum"] < 2e-2
@@ -73,18 +74,20 @@ def test_gradient_error_of_fluid_sliding_along_the_floor():
     over 2 wall + 2 dummy rows, shifted by s l0 along the floor, depth D l0 at the floor; RMS gradient error of the
     two rows next to the floor in rho g (``wall_slide_error``). CMPS: exact at s = 0 (round-off, < 1e-9);
     at s = 0.5 it is 0.745 rho g at D = 20 and 6.69 at D = 180 (the floor of the l0 = 1.6 mm dam break):
-    2 p_i sum r w / r^2 with p_i ~ rho g D l0, proportional to D (asserted: ratio 9 +- 0.1, as D/20 - small
-    offsets of the sampled rows). ``gradient_background: smoothed``: 0.017-0.022 rho g at every shift and both depths
-    (asserted under 0.03 and depth-independent to 1e-6: P reproduces a constant exactly). Standard gradient:
-    0.024-0.058 (asserted under 0.07)."""
-    cmps = wall_slide_error({})
+    2 p_i sum r w / r^2 with p_i ~ rho g D l0, proportional to D (asserted: ratio 9 +- 0.1). ``gradient_background:
+    smoothed`` at D = 60 and 180 (the background fully on): 0.017-0.022 rho g at every shift (asserted under 0.03
+    and depth-independent to 1e-6); at D = 20, inside the taper, 0.41 at s = 0.5 (asserted under the CMPS value).
+    Standard gradient: 0.024-0.058 (asserted under 0.07)."""
+    depths = (20.0, 60.0, 180.0)
+    cmps = wall_slide_error({}, depths=depths)
     assert cmps[(0.0, 180.0)] < 1e-9
     assert cmps[(0.5, 180.0)] > 5.0 and cmps[(0.5, 180.0)] / cmps[(0.5, 20.0)] == pytest.approx(9.0, abs=0.1)
-    bg = wall_slide_error({"gradient_background": "smoothed"})
+    bg = wall_slide_error({"gradient_background": "smoothed"}, depths=depths)
     std = wall_slide_error({"gradient": "standard"})
     for shift in (0.0, 0.25, 0.5):
-        assert bg[(shift, 20.0)] < 0.03 and bg[(shift, 180.0)] == pytest.approx(bg[(shift, 20.0)], rel=1e-6), shift
+        assert bg[(shift, 60.0)] < 0.03 and bg[(shift, 180.0)] == pytest.approx(bg[(shift, 60.0)], rel=1e-6), shift
         assert std[(shift, 180.0)] < 0.07, shift
+    assert bg[(0.5, 20.0)] < cmps[(0.5, 20.0)]
 
 
 @pytest.mark.parametrize("detection", ["density", "count", "asymmetry"])

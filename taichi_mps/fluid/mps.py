@@ -46,6 +46,7 @@ from .particles import ParticleSystem
 
 COUNT_FRACTION = 0.85        # surface_detection 'count': sparse below this share of the lattice's neighbours
 ASYMMETRY_FRACTION = 0.25    # surface_detection 'asymmetry': surface above this share of a flat surface's |a|
+BACKGROUND_TAPER = (10.0, 30.0)  # gradient_background 'smoothed': P = 0 below 10 rho |g| l0, the smoothed p above 30
 
 
 @ti.func
@@ -128,6 +129,7 @@ class MPSFluid:
         self.bg_smoothed = gradient_background == "smoothed" and self.cmps_gradient
         self.re_bg = radius_laplacian * l0                          # the neighbour list's reach
         self.bg_factor = background_lattice_factor(radius_laplacian, d)
+        self.bg_scale = self.rho * float(np.linalg.norm(gravity)) * l0    # rho |g| l0 [Pa]: the taper's unit
         self.count0 = lattice_count(radius_laplacian, d)          # neighbours within re_lap on the lattice
         self.asym_flat = flat_surface_asymmetry(radius_laplacian, d)   # |a| of a flat free-surface row
         self.collision = collision is not None and collision.enabled
@@ -252,11 +254,13 @@ class MPSFluid:
         the antisymmetry and is exact for linear fields on the lattice. ``phi_hat`` is unused here.
 
         Off the lattice the sum carries 2 phi_i sum_j r_ij w_ij / |r_ij|^2, which grows with phi, so with the depth
-        in particle spacings. With ``gradient_background='smoothed'`` the pair sum takes q = phi - P, P the smoothed
-        background (``background_at``, built first), and adds grad P(r_i) exactly:
-        (d/n0) sum_j (q_i + q_j) r_ij w_ij / |r_ij|^2 + grad P(r_i); the error becomes 2 q_i sum r w / r^2, q_i of
-        the order of the pressure change over 3 l0 whatever the depth. The pair part stays antisymmetric;
-        grad P is a body force, so the pressure forces no longer sum to zero (they sum to sum_i grad P_i)."""
+        in particle spacings (a fluid row sliding along a wall is off the wall's lattice). With
+        ``gradient_background='smoothed'`` the pair sum takes q = phi - P, P the smoothed background
+        (``build_background``, built first), and adds grad P(r_i): (d/n0) sum_j (q_i + q_j) r_ij w_ij / |r_ij|^2
+        + grad P(r_i); the error becomes 2 q_i sum r w / r^2, q_i of the order of the pressure change over 3 l0
+        whatever the depth. P is tapered to 0 below 10 rho |g| l0 (``BACKGROUND_TAPER``): near the free surface
+        the plain pair sum is accurate and the one-sided Shepard sum is not. The pair part stays antisymmetric;
+        grad P is a body force, so where the background is on the pressure forces no longer sum to zero."""
         g = ti.Vector.zero(float, self.dim)
         if ti.static(self.bg_smoothed):
             g = self._pair_gradient_shifted(i, phi, ti.max(phi[i], 0.0) - self.bg_p[i]) + self.bg_grad[i]
@@ -301,10 +305,10 @@ class MPSFluid:
 
     @ti.func
     def background_at(self, i, phi: ti.template()):
-        """P(r_i) = sum_k W_ik phi_k / sum_k W_ik (Shepard, W = (1 - r^2/R^2)^2, R = re_lap, over the fluid/wall
-        particles k within R, i itself included, phi clipped >= 0) into bg_p, and the exact gradient of that field
-        at r_i, grad P = sum_k grad W_ik (phi_k - P_i) / sum_k W_ik, divided by the lattice factor f
-        (``background_lattice_factor``: exact for a linear field on the lattice), into bg_grad."""
+        """S(r_i) = sum_k W_ik phi_k / sum_k W_ik (Shepard, W = (1 - r^2/R^2)^2, R = re_lap, over the fluid/wall
+        particles k within R, i itself included, phi clipped >= 0) and its gradient sum_k grad W_ik (phi_k - S_i) /
+        sum_k W_ik divided by the lattice factor f (``background_lattice_factor``: exact for a linear field on the
+        lattice); into bg_p and bg_grad the tapered P = F(S) and F'(S) grad S (``background_taper``)."""
         num = ti.max(phi[i], 0.0)
         den = 1.0
         dnum = ti.Vector.zero(float, self.dim)
@@ -324,17 +328,40 @@ class MPSFluid:
                     dnum += dw * pj
                     dden += dw
         P = num / den
-        self.bg_p[i] = P
-        self.bg_grad[i] = (dnum - P * dden) / (den * self.bg_factor)
+        F, dF = self.background_taper(P)
+        self.bg_p[i] = F
+        self.bg_grad[i] = dF * (dnum - P * dden) / (den * self.bg_factor)
+
+    @ti.func
+    def background_taper(self, u):
+        """F(u) and F'(u): 0 below a rho |g| l0, u above b rho |g| l0 ((a, b) = BACKGROUND_TAPER), u smoothstep
+        between: near the free surface (p small) the pair sum is the plain CMPS one, whose error 2 p_i sum r w / r^2
+        is small there, while the smoothed background's is not (truncated neighbourhoods)."""
+        a, b = ti.static(BACKGROUND_TAPER)
+        F = u
+        dF = 1.0
+        if ti.static(self.bg_scale > 0.0):
+            x = (u / self.bg_scale - a) / (b - a)
+            if x <= 0.0:
+                F = 0.0
+                dF = 0.0
+            elif x < 1.0:
+                tau = x * x * (3.0 - 2.0 * x)
+                F = u * tau
+                dF = tau + u * 6.0 * x * (1.0 - x) / ((b - a) * self.bg_scale)
+        return F, dF
 
     @ti.func
     def build_background(self, phi: ti.template()):
-        """The smoothed background of phi on every fluid/wall particle (``gradient_background='smoothed'``)."""
+        """The smoothed background of phi (``gradient_background='smoothed'``) on every fluid/wall particle: fluid
+        ``background_at``; wall rows P = F(p), their own pressure tapered (a Shepard sum there would miss the
+        dummies, which carry no pressure)."""
         for i in range(self.ps.n):
             if self.moves_freely(i):
                 self.background_at(i, phi)
             elif self.in_pressure_field(i):
-                self.bg_p[i] = ti.max(phi[i], 0.0)   # wall rows: P = p (their Shepard sum would miss the dummies)
+                F, _ = self.background_taper(ti.max(phi[i], 0.0))
+                self.bg_p[i] = F
                 self.bg_grad[i] = ti.Vector.zero(float, self.dim)
             else:
                 self.bg_p[i] = 0.0
