@@ -172,6 +172,10 @@ BAD = {
     "substeps typo": ({"fluid": DELETE, S: [CYL], "solids.substeps": "aut"}, [("solids.substeps", "'auto'", "'aut'")], 1),
     "solids density": ({"fluid": DELETE, S: [CYL], "solids.density": -2700}, [("solids.density", "must be > 0")], 1),
     "contact typo": ({"fluid": DELETE, S: [CYL], "solids.contact.frictoin": 0.3}, [("solids.contact.frictoin", "'friction'")], 1),
+    "background with standard gradient": ({"mps.gradient_background": "smoothed", "mps.gradient": "standard"},
+                                          [("mps.gradient_background", "CMPS pair sum only")], 1),
+    "background with standard scheme": ({"mps.gradient_background": "smoothed", "mps.scheme": "standard"},
+                                        [("mps.gradient_background", "CMPS pair sum only")], 1),
     # several errors at once: all of them, each with its own path
     "several type errors": ({"mps.shceme": "standard", "time.courant": 0, "mps.pressure_solver.method": "pgc",
                              "time.end": DELETE, "fluid.density": "heavy", "outptu": {}},

@@ -90,6 +90,38 @@ def test_gradient_error_of_fluid_sliding_along_the_floor():
     assert bg[(0.5, 20.0)] < cmps[(0.5, 20.0)]
 
 
+def test_deep_dam_break_holds_with_smoothed_background():
+    """The deep-column divergence itself: `cases/dam_break.yaml` at l0 = 1.25 mm (H/l0 = 234, 27k particles, one
+    thread, steps landing on t = 0.01 s as in `taichi-mps run`). With the default gradient it diverges at
+    t = 0.0129 s (step 125: fluid speed 1.1e4 m/s, the largest fluid pressure 5e4 rho g H; the near-wall pressure
+    alternates from step to step from t = 0.005 s, README "Resolution of a deep column"). With
+    ``gradient_background: smoothed`` it runs to t = 0.015 s (measured: the largest fluid pressure 0.379 rho g H,
+    the step-to-step alternation |p(n+1) - 2 p(n) + p(n-1)| / 4 of the fluid within 2.1 l0 of a wall 0.024 rho g H
+    RMS over the last step, 144 steps, 12 s). Asserted: no divergence, largest pressure under 1.5 rho g H
+    (hydrostatic is 1; the dam break's corner stays under 0.5 at these times), alternation under 0.1 rho g H
+    (the default's reached 0.1 at t = 0.01 s and 1 before it blew up)."""
+    from taichi_mps.config import load_case
+    from taichi_mps.geometry import FLUID
+    from taichi_mps.runner import next_output_time
+    from taichi_mps.simulation import Simulation
+
+    case = load_case("cases/dam_break.yaml", ["domain.particle_spacing=0.00125", "backend.threads=1", "time.end=0.015",
+                                              "mps.gradient_background=smoothed"])
+    sim = Simulation(case)
+    fluid = sim.ps.type.to_numpy() == FLUID
+    l0, W, rgH = 0.00125, case.domain.tank.width, 1000.0 * 9.81 * 0.292
+    last = []
+    while sim.t < 0.015 - 1e-12:
+        sim.step(next_output_time(sim.t, 0.01, 0.015))
+        last = (last + [sim.ps.pressure.to_numpy()])[-3:]
+    x = sim.ps.pos.to_numpy() / l0
+    near = fluid & ((x[:, 0] < 2.1) | (x[:, 1] < 2.1) | (x[:, 0] > W / l0 - 2.1))
+    alt = np.sqrt(np.mean((np.abs(last[2] - 2.0 * last[1] + last[0])[near] / 4.0 / rgH) ** 2))
+    pmax = last[2][fluid].max() / rgH
+    assert pmax < 1.5
+    assert alt < 0.1
+
+
 @pytest.mark.parametrize("detection", ["density", "count", "asymmetry"])
 def test_surface_detection_of_an_expanded_block(detection):
     """A 16 x 16 lattice block stretched by 2 % (n* = 0.944 n0 < beta n0 = 0.97 n0 in the middle, where the
