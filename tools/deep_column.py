@@ -92,7 +92,8 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--l0", type=float, nargs="+", default=[0.004, 0.0032, 0.0025, 0.002, 0.0016, 0.00125])
     ap.add_argument("--T", type=float, default=0.3, help="end time [s]")
-    ap.add_argument("--mps", nargs="*", default=[], metavar="KEY=VALUE", help="mps settings, e.g. gradient_background=smoothed")
+    ap.add_argument("--mps", nargs="*", default=[], metavar="KEY=VALUE",
+                    help="mps settings, e.g. gradient_background=smoothed")
     ap.add_argument("--json", default=None, help="default: out/deep_column/<mps settings or 'default'>.json")
     ap.add_argument("--plot", nargs="+", default=None, metavar="JSON", help="plot these files instead of running")
     ap.add_argument("--figure", default=str(ROOT / "out" / "deep_column" / "alternation.png"))
