@@ -21,7 +21,7 @@ Choices (documented in the README):
     (corrective matrix), ``wall_pressure='extrapolate'`` (Adami et al. 2012: wall rows Dirichlet at the
     value extrapolated with dp/dn = rho g.n after the last solve), ``surface_detection`` 'count' / 'asymmetry'
     (a second test for n* < beta n0; 'asymmetry' is the cmps-hs default), ``gradient_background='smoothed'``
-    (the CMPS pair sum of p - P with P a smoothed copy of p, plus the exact gradient of P; README "Resolution
+    (the CMPS pair sum of p - P with P a tapered Shepard smoothing of p, plus the gradient of P; README "Resolution
     of a deep column").
   * Negative pressure is clipped to 0 in the gradient (not in the stored solution).
   * Dummy particles count in n only; wall particles take part in the PPE and in the free-surface test.
