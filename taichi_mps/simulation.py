@@ -181,7 +181,8 @@ class Simulation:
                               collision=m.collision, variable_density=self._variable_density(),
                               hs_kappa=m.hs_kappa, source_correction=m.source_correction,
                               gradient_correction=m.gradient_correction, wall_pressure=m.wall_pressure,
-                              surface_detection=self._surface_detection())
+                              surface_detection=self._surface_detection(),
+                              gradient_background=m.gradient_background)
         self.solver = make_pressure_solver(self.fluid, m.pressure_solver, case.backend.arch, parallel=self.gpu_paths)
         if case.backend.arch != "cpu":
             from .backend import BackendError
@@ -225,6 +226,8 @@ class Simulation:
         if m.gradient == "auto" and self.coupling_model is not None:
             log.info("coupled scene: mps.gradient auto -> standard (consistent off the lattice; set mps.gradient: "
                      "cmps for the momentum-conserving pair sum)")
+            if m.gradient_background != "none":
+                log.info("mps.gradient_background: %s has no effect with the standard gradient", m.gradient_background)
             return "standard"
         return m.gradient
 
