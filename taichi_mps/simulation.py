@@ -29,6 +29,11 @@ from .geometry import (DUMMY, FLUID, SOLID, WALL, block_particles, expand_cylind
 from .invariants import bodies_outside
 from .limits import VISCOUS_DT_FACTOR
 
+# Liquid depth in particle spacings above which the CMPS pair sum without a background gets a warning: the dam break
+# (cases/dam_break.yaml) held to 0.3 s at H/l0 = 73-117 and diverged at 146, 182 and 234 (README "Resolution of a
+# deep column").
+DEEP_COLUMN = 120
+
 log = logging.getLogger("taichi_mps")
 
 
@@ -215,6 +220,17 @@ class Simulation:
         self.reference_speed = case.time.reference_speed or math.sqrt(2.0 * g * self.fluid_top)
         nu = case.fluid.kinematic_viscosity
         self.viscous_dt = VISCOUS_DT_FACTOR * l0 * l0 / nu if nu > 0 else math.inf
+        self._warn_deep_column(l0)
+
+    def _warn_deep_column(self, l0: float):
+        """One warning when the CMPS pair sum runs in a column deeper than DEEP_COLUMN l0 without the
+        background: the dam break diverged from H/l0 = 146 that way (README "Resolution of a deep column")."""
+        m = self.case.mps
+        cmps = m.gradient == "cmps" or (m.gradient == "auto" and m.scheme == "cmps-hs" and self.coupling_model is None)
+        if cmps and m.gradient_background == "none" and self.fluid_top / l0 > DEEP_COLUMN:
+            log.warning("deep column: the liquid is %.0f l0 deep with the CMPS gradient; the dam break diverged from "
+                        "146 l0 (README \"Resolution of a deep column\"): set mps.gradient_background: smoothed "
+                        "(or mps.gradient: standard)", self.fluid_top / l0)
 
     def _gradient(self) -> str:
         """mps.gradient, with 'auto' resolved to 'standard' in a coupled scene: the CMPS pair sum (p_i + p_j)

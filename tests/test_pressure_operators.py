@@ -170,3 +170,26 @@ def test_wall_pressure_extrapolation_is_hydrostatic():
 
 # The still column with the default surface test of CMPS-HS (asymmetry) against the issue's targets:
 # tests/test_mps.py::test_hydrostatic_floor_noise_lower_with_cmps_hs.
+
+
+def test_deep_column_warning(caplog):
+    """A liquid deeper than DEEP_COLUMN (120) l0 with the CMPS pair sum and no background gets one warning that
+    names mps.gradient_background (the dam break diverged from 146 l0); 73 l0, or the background on, gets none."""
+    import logging
+    from pathlib import Path
+
+    from taichi_mps.backend import init_taichi
+    from taichi_mps.config import load_case
+    from taichi_mps.simulation import Simulation
+
+    init_taichi("cpu", "f64", 2)
+    case_path = Path(__file__).resolve().parents[1] / "cases" / "dam_break.yaml"
+    for sets, warned in ((["domain.particle_spacing=0.002"], True), ([], False),
+                         (["domain.particle_spacing=0.002", "mps.gradient_background=smoothed"], False)):
+        caplog.clear()
+        with caplog.at_level(logging.WARNING):
+            Simulation(load_case(case_path, sets))
+        hits = [r for r in caplog.records if "deep column" in r.getMessage()]
+        assert len(hits) == (1 if warned else 0), (sets, [r.getMessage() for r in caplog.records])
+        if warned:
+            assert "mps.gradient_background: smoothed" in hits[0].getMessage()
