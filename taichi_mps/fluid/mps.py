@@ -261,7 +261,7 @@ class MPSFluid:
     @ti.func
     def gradient_standard(self, i, phi: ti.template(), phi_hat: ti.template()):
         """Eq. (2) with phihat: (d/n0) sum_j (phi_j - phihat_i) r_ij w_ij / |r_ij|^2 (phi clipped >= 0)."""
-        return self._pair_gradient(i, phi, -phi_hat[i])
+        return self._pair_gradient(i, phi, -phi_hat[i], False)
 
     @ti.func
     def gradient_cmps(self, i, phi: ti.template(), phi_hat: ti.template()):
@@ -284,21 +284,22 @@ class MPSFluid:
         grad P is a body force, so where the background is on the pressure forces no longer sum to zero."""
         g = ti.Vector.zero(float, self.dim)
         if ti.static(self.bg_smoothed):
-            g = self._pair_gradient_shifted(i, phi, ti.max(phi[i], 0.0) - self.bg_p[i]) + self.bg_grad[i]
+            g = self._pair_gradient(i, phi, ti.max(phi[i], 0.0) - self.bg_p[i], True) + self.bg_grad[i]
         else:
-            g = self._pair_gradient(i, phi, ti.max(phi[i], 0.0))
+            g = self._pair_gradient(i, phi, ti.max(phi[i], 0.0), False)
         return g
 
     @ti.func
     def gradient_consistent(self, i, phi: ti.template()):
         """(d/n0) sum_j (phi_j - phi_i) r_ij w_ij / |r_ij|^2 (phi clipped >= 0); with the corrective matrix
         (always on for this gradient) exact for linear fields on any arrangement, but not antisymmetric."""
-        return self._pair_gradient(i, phi, -ti.max(phi[i], 0.0))
+        return self._pair_gradient(i, phi, -ti.max(phi[i], 0.0), False)
 
     @ti.func
-    def _pair_gradient(self, i, phi: ti.template(), offset):
+    def _pair_gradient(self, i, phi: ti.template(), offset, shifted: ti.template()):
         """(d/n0) sum_j (phi_j + offset) r_ij w_ij / |r_ij|^2, phi_j clipped >= 0: offset = -phihat_i the
-        standard gradient, +phi_i the CMPS sum, -phi_i the difference."""
+        standard gradient, +phi_i the CMPS sum, -phi_i the difference; ``shifted``: phi_j - P_j, P the smoothed
+        background (gradient_background: smoothed)."""
         g = ti.Vector.zero(float, self.dim)
         for k in range(self.ps.neighbour_count[i]):
             j = self.ps.neighbours[i, k]
@@ -307,21 +308,10 @@ class MPSFluid:
                 r2 = rij.norm_sqr()
                 w = weight(ti.sqrt(r2), self.re_n)
                 if w > 0.0:
-                    g += (ti.max(phi[j], 0.0) + offset) * rij * (w / r2)
-        return self.grad_coeff * g
-
-    @ti.func
-    def _pair_gradient_shifted(self, i, phi: ti.template(), offset):
-        """(d/n0) sum_j (phi_j - P_j + offset) r_ij w_ij / |r_ij|^2, phi_j clipped >= 0, P the smoothed background."""
-        g = ti.Vector.zero(float, self.dim)
-        for k in range(self.ps.neighbour_count[i]):
-            j = self.ps.neighbours[i, k]
-            if self.in_pressure_field(j):
-                rij = self.ps.pos[j] - self.ps.pos[i]
-                r2 = rij.norm_sqr()
-                w = weight(ti.sqrt(r2), self.re_n)
-                if w > 0.0:
-                    g += (ti.max(phi[j], 0.0) - self.bg_p[j] + offset) * rij * (w / r2)
+                    if ti.static(shifted):
+                        g += (ti.max(phi[j], 0.0) - self.bg_p[j] + offset) * rij * (w / r2)
+                    else:
+                        g += (ti.max(phi[j], 0.0) + offset) * rij * (w / r2)
         return self.grad_coeff * g
 
     @ti.func
