@@ -225,9 +225,7 @@ class Simulation:
     def _warn_deep_column(self, l0: float):
         """One warning when the CMPS pair sum runs in a column deeper than DEEP_COLUMN l0 without the
         background: the dam break diverged from H/l0 = 146 that way (README "Resolution of a deep column")."""
-        m = self.case.mps
-        cmps = m.gradient == "cmps" or (m.gradient == "auto" and m.scheme == "cmps-hs" and self.coupling_model is None)
-        if cmps and m.gradient_background == "none" and self.fluid_top / l0 > DEEP_COLUMN:
+        if self.fluid.cmps_gradient and not self.fluid.bg_smoothed and self.fluid_top / l0 > DEEP_COLUMN:
             log.warning("deep column: the liquid is %.0f l0 deep with the CMPS gradient; the dam break diverged from "
                         "146 l0 (README \"Resolution of a deep column\"): set mps.gradient_background: smoothed "
                         "(or mps.gradient: standard)", self.fluid_top / l0)

@@ -44,11 +44,10 @@ def test_amg_pcg_matches_direct_solver():
 
 def test_auto_picks_pcg():
     """method: auto is MIC(0)-PCG at any size and arch (deflated from 30k particles on the CPU, where it beat
-    AMG-PCG up to 300k particles): a 600-particle column and a 1M-particle count alike."""
+    AMG-PCG up to 300k particles): the resolution depends on nothing else."""
     from taichi_mps.fluid.ppe import resolve_method
     case = case_from_dict(small_case(pressure_solver={"method": "auto"}))
-    for arch, n in (("cpu", 600), ("cpu", 10**6), ("cuda", 10**6)):
-        assert resolve_method(case.mps.pressure_solver, arch, n) == "pcg"
+    assert resolve_method(case.mps.pressure_solver) == "pcg"
 
 
 def test_amg_on_a_gpu_arch_is_refused_with_its_key():

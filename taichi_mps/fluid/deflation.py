@@ -81,19 +81,20 @@ class BlockDeflation:
         identity rows (free surface, dummies); returns the number of coarse unknowns."""
         for key in range(self.num_blocks):
             self.coarse_of_key[key] = -1
-        for q in range(m):
+        for q in range(m):                       # block_of holds the block key until the keys are numbered
+            key = -1
             if solver.f.in_system[self.ps.order[q]]:
-                self.coarse_of_key[self.block_key(self.ps.order[q])] = 0
+                key = self.block_key(self.ps.order[q])
+                self.coarse_of_key[key] = 0
+            self.block_of[q] = key
         k = 0
         for key in range(self.num_blocks):
             if self.coarse_of_key[key] == 0:
                 self.coarse_of_key[key] = k
                 k += 1
         for q in range(m):
-            c = -1
-            if solver.f.in_system[self.ps.order[q]]:
-                c = self.coarse_of_key[self.block_key(self.ps.order[q])]
-            self.block_of[q] = c
+            if self.block_of[q] >= 0:
+                self.block_of[q] = self.coarse_of_key[self.block_of[q]]
         return k
 
     @ti.func
@@ -185,6 +186,14 @@ class BlockDeflation:
             self.g[c] += ti.cast(v, ti.f64)
 
     @ti.func
+    def solve_restricted(self, v: ti.template(), m):
+        """g = E^-1 Z^T v over the m ordered rows."""
+        self.clear_coarse()
+        for q in range(m):
+            self.restrict_row(q, v[q])
+        self.solve_coarse()
+
+    @ti.func
     def restrict_w_row(self, q, v):
         """g += W^T e_q v: (Z^T A t) accumulated as the rows of t are produced."""
         vv = ti.cast(v, ti.f64)
@@ -206,17 +215,6 @@ class BlockDeflation:
             self.g[c] = y
             for l in range(self.first[c], c):
                 self.g[l] -= self.factor[c, c - l] * y
-
-    @ti.func
-    def project(self, v: ti.template(), out: ti.template(), m):
-        """out = W E^-1 W^T v over the ordered rows: one pass to restrict, the coarse solve, one pass to
-        prolong (kept out of the solver's sweeps, whose dependency chains they would lengthen)."""
-        self.clear_coarse()
-        for q in range(m):
-            self.restrict_w_row(q, v[q])
-        self.solve_coarse()
-        for q in range(m):
-            out[q] = self.w_row_product(q)
 
     @ti.func
     def w_row_product(self, q):

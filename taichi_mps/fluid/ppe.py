@@ -286,10 +286,7 @@ class PCGSolver:
     @ti.func
     def deflate_residual(self, m) -> float:
         """r = P r = r - W E^-1 Z^T r (DEF1's start: Z^T r = 0 afterwards); returns |r|^2."""
-        self.deflation.clear_coarse()
-        for q in range(m):
-            self.deflation.restrict_row(q, self.r[q])
-        self.deflation.solve_coarse()
+        self.deflation.solve_restricted(self.r, m)
         rr = 0.0
         for q in range(m):
             self.r[q] -= self.deflation.w_row_product(q)
@@ -301,10 +298,9 @@ class PCGSolver:
         """x = x~ + Z E^-1 Z^T (b - A x~): the solution of A x = b from the deflated system's (its residual
         b - A x is the deflated residual P (b - A x~))."""
         self.matvec(self.x, self.Ap, m)
-        self.deflation.clear_coarse()
         for q in range(m):
-            self.deflation.restrict_row(q, self.b[q] - self.Ap[q])
-        self.deflation.solve_coarse()
+            self.Ap[q] = self.b[q] - self.Ap[q]
+        self.deflation.solve_restricted(self.Ap, m)
         for q in range(m):
             self.x[q] += self.deflation.z_row_product(q)
 
@@ -785,26 +781,24 @@ def _dot(a, b) -> float:
     return float(np.add.reduce(a * b))
 
 
-def resolve_method(cfg, arch: str, num_particles: int) -> str:
-    """mps.pressure_solver.method with 'auto' resolved: pcg (deflated from DEFLATION_MIN_PARTICLES on the CPU;
-    it beat AMG at every size measured, up to 300k particles)."""
-    if cfg.method != "auto":
-        return cfg.method
-    return "pcg"
+def resolve_method(cfg) -> str:
+    """mps.pressure_solver.method with 'auto' resolved: pcg at any size and arch (deflated from
+    DEFLATION_MIN_PARTICLES on the CPU; it beat AMG at every size measured, up to 300k particles)."""
+    return "pcg" if cfg.method == "auto" else cfg.method
 
 
 def resolve_deflation_block(cfg, num_particles: int) -> int:
     """mps.pressure_solver.deflation_block with 'auto' resolved (see DEFLATION_MIN_PARTICLES)."""
     if cfg.deflation_block != "auto":
         return int(cfg.deflation_block)
-    return DEFLATION_BLOCK if num_particles >= DEFLATION_MIN_PARTICLES and cfg.preconditioner == "mic" else 0
+    return DEFLATION_BLOCK if num_particles >= DEFLATION_MIN_PARTICLES else 0   # PCGSolver: MIC(0) path only
 
 
 def make_pressure_solver(fluid, cfg, arch: str = "cpu", parallel: bool | None = None):
     """The solver of ``cfg.method`` ('auto' resolved); its ``method`` attribute names the one chosen.
     ``parallel``: the PCG's parallel (GPU) path; None = by arch (tests force it on the CPU)."""
     parallel = arch != "cpu" if parallel is None else parallel
-    method = resolve_method(cfg, "cuda" if parallel else arch, fluid.ps.n)
+    method = resolve_method(cfg)
     if method in ("amg", "direct") and arch != "cpu":
         raise ValueError(f"mps.pressure_solver.method: '{method}' runs on the CPU backend only; use 'pcg'")
     if method == "amg":

@@ -41,12 +41,17 @@ def _index(name: str, default: int) -> int:
     return int(m.group(1)) if m else default
 
 
-def _read(run: Path, name: str):
-    import meshio
-
+def _listed_file(run: Path, name: str) -> Path:
     path = run / name
     if not path.is_file():
         raise FramesError(f"{path}: listed in the VTU series but missing")
+    return path
+
+
+def _read(run: Path, name: str):
+    import meshio
+
+    path = _listed_file(run, name)
     try:
         return meshio.read(path)
     except Exception as exc:  # meshio raises many kinds
@@ -105,8 +110,7 @@ def render_run(run_dir, color_by: str = "pressure", out_dir=None, video=None, fp
             raise FramesError(f"--video needs the optional extra 'video': {VIDEO_HINT}") from None
     for files in (particles, cylinders):   # a missing file stops the command before any renderer or folder exists
         for f in files:
-            if not (run / f["name"]).is_file():
-                raise FramesError(f"{run / f['name']}: listed in the VTU series but missing")
+            _listed_file(run, f["name"])
     case = _load_case(run)
     out = Path(out_dir) if out_dir is not None else run / f"frames_{color_by}"
     if out.exists() and not out.is_dir():
