@@ -180,17 +180,21 @@ def test_deflation_through_the_case_file_steps_like_the_plain_solver():
 
 
 def test_deflation_auto_and_bad_values():
-    """deflation_block: auto is off for small systems and DEFLATION_BLOCK from DEFLATION_MIN_PARTICLES; 1, 65,
-    jacobi or a direct solver are refused with the key named."""
+    """deflation_block: auto is off for small systems and in f32, DEFLATION_BLOCK from DEFLATION_MIN_PARTICLES;
+    1, 65, jacobi, a direct solver or f32 are refused with the key named."""
     from taichi_mps.fluid.ppe import DEFLATION_BLOCK, DEFLATION_MIN_PARTICLES, resolve_deflation_block
     cfg = case_from_dict(small_case()).mps.pressure_solver
     assert cfg.deflation_block == "auto"
     assert resolve_deflation_block(cfg, 600) == 0
     assert resolve_deflation_block(cfg, DEFLATION_MIN_PARTICLES) == DEFLATION_BLOCK > 0
-    for bad in ({"deflation_block": 1}, {"deflation_block": 65}, {"deflation_block": 4, "preconditioner": "jacobi"},
-                {"deflation_block": 4, "method": "direct"}):
+    assert resolve_deflation_block(cfg, DEFLATION_MIN_PARTICLES, "f32") == 0
+    for bad, precision in (({"deflation_block": 1}, "f64"), ({"deflation_block": 65}, "f64"),
+                           ({"deflation_block": 4, "preconditioner": "jacobi"}, "f64"),
+                           ({"deflation_block": 4, "method": "direct"}, "f64"), ({"deflation_block": 4}, "f32")):
+        data = small_case(pressure_solver=bad)
+        data["backend"] = {"precision": precision}
         with pytest.raises(ConfigError) as exc:
-            case_from_dict(small_case(pressure_solver=bad))
+            case_from_dict(data)
         assert "mps.pressure_solver.deflation_block" in str(exc.value), bad
 
 
@@ -199,7 +203,9 @@ def test_deflated_solve_in_f32_keeps_its_gain():
     block sums of Laplacian rows that nearly cancel, and with f32 ones (W != A Z) the deflated solve degrades or
     stalls (measured on this dam break, 9k particles after 5 steps, to 1e-6 from the warm start: 31 iterations
     against 24 undeflated; at 20k it did not converge in 2000). With f64 ones it needs 15: the test asks for
-    fewer than 0.8 x the undeflated count, and the reported residual within the tolerance."""
+    fewer than 0.8 x the undeflated count, and the reported residual within the tolerance. (The case file refuses
+    deflation in f32 and auto leaves it off there: from the lattice start, blocks of 4 at l0 = 4 mm, it stalled at
+    a residual of 1e-2; this test keeps the solver class honest when it is built directly.)"""
     from pathlib import Path
 
     from taichi_mps.config import load_case

@@ -787,14 +787,18 @@ def resolve_method(cfg) -> str:
     return "pcg" if cfg.method == "auto" else cfg.method
 
 
-def resolve_deflation_block(cfg, num_particles: int) -> int:
-    """mps.pressure_solver.deflation_block with 'auto' resolved (see DEFLATION_MIN_PARTICLES)."""
+def resolve_deflation_block(cfg, num_particles: int, precision: str = "f64") -> int:
+    """mps.pressure_solver.deflation_block with 'auto' resolved (see DEFLATION_MIN_PARTICLES); off in f32, where
+    the deflated iteration (DEF1) can stall: the dam break's first solve, from the lattice, stopped at a residual
+    of 1.1e-2 after 2000 iterations (undeflated: converged)."""
     if cfg.deflation_block != "auto":
         return int(cfg.deflation_block)
+    if precision == "f32":
+        return 0
     return DEFLATION_BLOCK if num_particles >= DEFLATION_MIN_PARTICLES else 0   # PCGSolver: MIC(0) path only
 
 
-def make_pressure_solver(fluid, cfg, arch: str = "cpu", parallel: bool | None = None):
+def make_pressure_solver(fluid, cfg, arch: str = "cpu", parallel: bool | None = None, precision: str = "f64"):
     """The solver of ``cfg.method`` ('auto' resolved); its ``method`` attribute names the one chosen.
     ``parallel``: the PCG's parallel (GPU) path; None = by arch (tests force it on the CPU)."""
     parallel = arch != "cpu" if parallel is None else parallel
@@ -808,6 +812,6 @@ def make_pressure_solver(fluid, cfg, arch: str = "cpu", parallel: bool | None = 
     else:
         solver = PCGSolver(fluid, cfg.tolerance, cfg.max_iterations, cfg.warm_start, serial=not parallel,
                            preconditioner=cfg.preconditioner, mic_tau=cfg.mic_tau,
-                           deflation_block=resolve_deflation_block(cfg, fluid.ps.n))
+                           deflation_block=resolve_deflation_block(cfg, fluid.ps.n, precision))
     solver.method = method
     return solver
