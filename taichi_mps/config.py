@@ -96,6 +96,9 @@ class PressureSolverConfig:
     amg_rebuild_every: int = _num(5, ge=1, doc="amg: steps between rebuilds of the multigrid hierarchy")
     deflation_block: Union[Literal["auto"], int] = "auto"   # pcg with mic on the CPU: subdomain deflation on
     #   blocks of this many l0 cells a side; 0: off; auto: 6 from 30k particles (DEFLATION_MIN_PARTICLES), else 0
+    workers: Union[Literal["auto"], int] = "auto"   # pcg with mic on the CPU: 2 = two domains and a separator,
+    #   solved on two cores (one when another process holds them: the same bits); 1 = one domain on one core;
+    #   auto: 2 from 2000 particles (TWO_DOMAIN_MIN_PARTICLES) when backend.threads is not 1, else 1
 
 
 @dataclass(frozen=True)
@@ -446,6 +449,18 @@ def _check_case(case: CaseConfig, errors: list[str]):
         elif not amg_available():
             errors.append("mps.pressure_solver.method: 'amg' needs pyamg and scipy, which are not installed "
                           "(pip install -e '.[amg]'), or use 'pcg'")
+    wk = m.pressure_solver.workers
+    if isinstance(wk, int) or wk != "auto":
+        if wk not in (1, 2) or isinstance(wk, bool):
+            errors.append(f"mps.pressure_solver.workers: must be 'auto', 1 or 2, got {wk!r}")
+        elif wk == 2 and m.pressure_solver.method in ("amg", "direct"):
+            errors.append(f"mps.pressure_solver.workers: 2 splits the PCG solver's MIC(0) sweeps; method is "
+                          f"'{m.pressure_solver.method}' (use method pcg or auto, or workers 1)")
+        elif wk == 2 and m.pressure_solver.preconditioner != "mic":
+            errors.append("mps.pressure_solver.workers: 2 needs preconditioner mic, not jacobi; use workers 1")
+        elif wk == 2 and case.backend.arch != "cpu":
+            errors.append(f"mps.pressure_solver.workers: 2 is for the CPU backend (backend.arch is "
+                          f"{case.backend.arch}: the GPU path solves in parallel on its own); use auto or 1")
     db = m.pressure_solver.deflation_block
     if isinstance(db, int):
         if db != 0 and not 2 <= db <= 64:

@@ -8,7 +8,8 @@ assembled PPE (asm: rows in the system, their diag, b and live coefficients, n*,
     diff a.txt b.txt
     STEPS=300 PYTHONPATH=... python tools/state_hash.py default two_fluid   # named configurations only
 
-One thread (backend.threads=1) so that every run is deterministic.
+One thread (backend.threads=1) so that every run is deterministic; THREADS=2 runs two (the two-domain configurations
+then solve on two cores: the same bits as on one).
 """
 import hashlib
 import os
@@ -40,6 +41,9 @@ CONFIGS = {   # name: (case, overrides); the cmps-hs default resolves surface_de
     "two_fluid": (CY, ["coupling.model=two_fluid"]),
     "overlap_mixed": (CY, ["coupling.model=overlap_mixed"]),
     "two_fluid_extrap": (CY, ["coupling.model=two_fluid", "mps.surface_detection=count"] + EXTRAP),
+    "deflated": (DB, ["mps.pressure_solver.deflation_block=4"]),
+    "two_domains": (DB, ["mps.pressure_solver.workers=2"]),
+    "two_domains_deflated": (DB, ["mps.pressure_solver.workers=2", "mps.pressure_solver.deflation_block=4"]),
     "f32_default": (DB, F32),
     "f32_count_extrap": (DB, F32 + ["mps.surface_detection=count"] + EXTRAP),
     "f32_kappa": (DB, F32 + ["mps.hs_kappa=true"]),
@@ -57,7 +61,7 @@ def h(*arrays):
 
 def run(name, steps=int(os.environ.get("STEPS", 30))):
     path, over = CONFIGS[name]
-    case = load_case(ROOT / path, over + ["backend.threads=1"])
+    case = load_case(ROOT / path, over + ["backend.threads=" + os.environ.get("THREADS", "1")])
     sim = Simulation(case)
     for _ in range(steps):
         sim.step()

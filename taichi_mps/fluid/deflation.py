@@ -7,7 +7,8 @@ positive definite when A is), deflated CG (DEF1, Tang, Nabben, Vuik & Erlangga 2
 surface far above) removed from its spectrum, and recovers x = x~ + Z E^-1 Z^T (b - A x~). The true residual of
 that x equals the deflated residual P (b - A x~), so the stopping test of the solver is unchanged.
 
-Everything here is ``ti.func`` called from the PCG's one serial kernel: the block map, W (a few slots per row),
+Everything here is ``ti.func`` called from the PCG's kernels (fields are updated as ``a = a + v``, never ``a += v``,
+which Taichi makes atomic inside the two-worker kernel's parallel loop): the block map, W (a few slots per row),
 E in band storage and its Cholesky factor on the envelope of each row are rebuilt every solve (the matrix changes
 every step); per CG iteration the solver scatters W^T t into the coarse vector, solves with the factor and
 gathers W y, a few slots per row and two triangular sweeps over the coarse rows.
@@ -58,6 +59,7 @@ class BlockDeflation:
         self.first = ti.field(ti.i32, self.capacity)        # first column of row c of E (its envelope)
         self.factor = ti.field(ti.f64, (self.capacity, bw + 1))   # E, then its Cholesky factor: [c, c - b]
         self.g = ti.field(ti.f64, self.capacity)            # coarse right-hand side, then solution
+        self.g_worker = None                                 # per-worker W^T t sums (two_domain.py)
         self.num_coarse = ti.field(ti.i32, ())
         self.ok = ti.field(ti.i32, ())
 
@@ -123,7 +125,7 @@ class BlockDeflation:
                 end = base + 1
                 last_b = c                                     # the columns come in cell order: runs of a block
                 last_s = base
-                for e in range(solver.row_start[q], solver.row_start[q + 1]):
+                for e in range(solver.row_start[q], solver.row_end[q]):
                     b = self.block_of[solver.col[e]]
                     if b != last_b:
                         last_b = b
@@ -132,11 +134,11 @@ class BlockDeflation:
                             self.w_block[end] = b
                             self.w_val[end] = 0.0
                             end += 1
-                    self.w_val[last_s] += ti.cast(solver.val[e], ti.f64)
+                    self.w_val[last_s] = self.w_val[last_s] + ti.cast(solver.val[e], ti.f64)
                 for s in range(base, end):
                     b = self.w_block[s]
                     if b <= c and c - b <= self.bandwidth:   # always inside the band (bandwidth bound)
-                        self.factor[c, c - b] += self.w_val[s]
+                        self.factor[c, c - b] = self.factor[c, c - b] + self.w_val[s]
                         self.first[c] = ti.min(self.first[c], b)
         self.w_start[m] = end
 
@@ -183,7 +185,7 @@ class BlockDeflation:
         """g += Z^T e_q v (the coarse sum of a vector, one row at a time)."""
         c = self.block_of[q]
         if c >= 0:
-            self.g[c] += ti.cast(v, ti.f64)
+            self.g[c] = self.g[c] + ti.cast(v, ti.f64)
 
     @ti.func
     def solve_restricted(self, v: ti.template(), m):
@@ -198,7 +200,31 @@ class BlockDeflation:
         """g += W^T e_q v: (Z^T A t) accumulated as the rows of t are produced."""
         vv = ti.cast(v, ti.f64)
         for s in range(self.w_start[q], self.w_start[q + 1]):
-            self.g[self.w_block[s]] += self.w_val[s] * vv
+            b = self.w_block[s]
+            self.g[b] = self.g[b] + self.w_val[s] * vv
+
+    def enable_workers(self):
+        """Allocate the two workers' coarse sums (two_domain.py)."""
+        self.g_worker = ti.field(ti.f64, (2, self.capacity))
+
+    @ti.func
+    def clear_worker(self, w):
+        for c in range(self.num_coarse[None]):
+            self.g_worker[w, c] = 0.0
+
+    @ti.func
+    def restrict_w_row_worker(self, w, q, v):
+        """g_w += W^T e_q v: restrict_w_row into worker w's sums."""
+        vv = ti.cast(v, ti.f64)
+        for s in range(self.w_start[q], self.w_start[q + 1]):
+            b = self.w_block[s]
+            self.g_worker[w, b] = self.g_worker[w, b] + self.w_val[s] * vv
+
+    @ti.func
+    def combine_workers(self):
+        """g = g_0 + g_1."""
+        for c in range(self.num_coarse[None]):
+            self.g[c] = self.g_worker[0, c] + self.g_worker[1, c]
 
     @ti.func
     def solve_coarse(self):
@@ -214,7 +240,7 @@ class BlockDeflation:
             y = self.g[c] / self.factor[c, 0]
             self.g[c] = y
             for l in range(self.first[c], c):
-                self.g[l] -= self.factor[c, c - l] * y
+                self.g[l] = self.g[l] - self.factor[c, c - l] * y
 
     @ti.func
     def w_row_product(self, q):

@@ -72,7 +72,15 @@ class ParticleSystem:
         self.num_order_cells = int(np.prod(self.order_shape))
         self.order_count = ti.field(ti.i32, self.num_order_cells)
         self.order_start = ti.field(ti.i32, self.num_order_cells + 1)
-        self.order_key = ti.field(ti.i32, n)
+        self.order_key = ti.field(ti.i32, n)     # the particle's order cell (row-major, x fastest)
+        self.order_sort_key = ti.field(ti.i32, n)   # the key it is sorted by: the cell, or its two-domain place
+        # two-domain order (PCGSolver workers = 2): columns of order cells [0, s) first, then [s + w, nx), then
+        # the separator [s, s + w), w = ceil(search radius / l0) columns wide, so that no row of the first
+        # domain couples to a row of the second; s balances the two domains' particles
+        self.two_domains = False   # set by PCGSolver (workers = 2) before the first solve
+        self.separator_width = int(math.ceil(search_radius / l0 - 1e-9))
+        self.column_count = ti.field(ti.i32, self.order_shape[0])
+        self.domain_split = ti.field(ti.i32, 4)    # s, rows of domain 0, of domain 1, of the separator
         self.order = ti.field(ti.i32, n)         # particle indices in elimination order
         self.order_rank = ti.field(ti.i32, n)    # position of each particle in that order (-1: ghost)
         self.num_ordered = ti.field(ti.i32, ())
@@ -187,6 +195,25 @@ class ParticleSystem:
             k = k * self.order_shape[d] + c
         return k
 
+    @ti.func
+    def two_domain_key(self, k, s):
+        """Place of order cell k (row-major, x fastest) in the two-domain order with split column s: a
+        bijection of [0, num_order_cells) that lists domain 0 (columns < s), domain 1 (columns >= s + w), then
+        the separator, each row-major."""
+        nx = self.order_shape[0]
+        w = self.separator_width
+        cx = k % nx
+        rest = k // nx
+        rows = self.num_order_cells // nx
+        key = 0
+        if cx < s:
+            key = rest * s + cx
+        elif cx >= s + w:
+            key = s * rows + rest * (nx - s - w) + (cx - s - w)
+        else:
+            key = (nx - w) * rows + rest * w + (cx - s)
+        return key
+
     @ti.kernel
     def build_elimination_order(self):
         """Order of the pressure solve: counting sort of the non-ghost particles on l0-sized cells."""
@@ -195,8 +222,52 @@ class ParticleSystem:
             self.order_rank[i] = -1
             if self.type[i] != GHOST:
                 self.order_key[i] = self.order_cell(self.pos[i])
-        self.sort_by_key(self.order_key, self.num_order_cells, self.order_count, self.order_start, self.order)
+            self.order_sort_key[i] = self.order_key[i]
+        if ti.static(self.two_domains):
+            nx = self.order_shape[0]
+            w = self.separator_width
+            for c in range(nx):
+                self.column_count[c] = 0
+            for i in range(self.n):
+                if self.order_key[i] >= 0:
+                    ti.atomic_add(self.column_count[self.order_key[i] % nx], 1)
+            ti.loop_config(serialize=True)
+            for _ in range(1):   # s: the split that balances domain 0 against domain 1
+                total = 0
+                for c in range(nx):
+                    total += self.column_count[c]
+                best = 0
+                best_gap = total + 1
+                left = 0
+                for s in range(ti.max(nx - w + 1, 1)):
+                    right = total - left
+                    for c in range(s, ti.min(s + w, nx)):
+                        right -= self.column_count[c]
+                    gap = ti.abs(left - right)
+                    if gap < best_gap:
+                        best_gap = gap
+                        best = s
+                    left += self.column_count[s]
+                self.domain_split[0] = best
+            for i in range(self.n):
+                if self.order_key[i] >= 0:
+                    self.order_sort_key[i] = self.two_domain_key(self.order_key[i], self.domain_split[0])
+        self.sort_by_key(self.order_sort_key, self.num_order_cells, self.order_count, self.order_start, self.order)
         self.num_ordered[None] = self.order_start[self.num_order_cells]
+        if ti.static(self.two_domains):
+            rows = self.num_order_cells // self.order_shape[0]
+            s = self.domain_split[0]
+            n01 = self.order_start[(self.order_shape[0] - self.separator_width) * rows]
+            self.domain_split[1] = self.order_start[s * rows]
+            self.domain_split[2] = n01 - self.domain_split[1]
+            self.domain_split[3] = self.num_ordered[None] - n01
+        if ti.static(self.two_domains):
+            rows = self.num_order_cells // self.order_shape[0]
+            s = self.domain_split[0]
+            n01 = self.order_start[(self.order_shape[0] - self.separator_width) * rows]
+            self.domain_split[1] = self.order_start[s * rows]
+            self.domain_split[2] = n01 - self.domain_split[1]
+            self.domain_split[3] = self.num_ordered[None] - n01
         for q in range(self.num_ordered[None]):
             self.order_rank[self.order[q]] = q
 

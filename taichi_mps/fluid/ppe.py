@@ -22,10 +22,17 @@ k-th neighbour j. Rows outside the system hold p = 0.
 Convergence test: |b - A p| <= tolerance |b| (2-norms over the rows in the system).
 """
 
+import logging
+
 import numpy as np
 import taichi as ti
 
 from .deflation import BlockDeflation
+import time
+
+from .two_domain import KernelChoice, TwoDomainSolve
+
+log = logging.getLogger(__name__)
 
 ITERATIONS, DONE = 4, 5   # slots of PCGSolver.scalars on the parallel path
 # over-relaxation of the parallel path's multicolour SSOR sweeps: PCG iterations to 1e-8 on the dam break
@@ -60,7 +67,7 @@ class PCGSolver:
 
     def __init__(self, fluid, tolerance: float, max_iterations: int, warm_start: bool = True,
                  serial: bool = True, preconditioner: str = "mic", mic_tau: float = 0.995, eisenstat: bool = True,
-                 sgs_omega: float = SGS_OMEGA, deflation_block: int = 0):
+                 sgs_omega: float = SGS_OMEGA, deflation_block: int = 0, workers: int = 1):
         self.f = fluid
         self.ps = fluid.ps
         n = self.ps.n
@@ -97,12 +104,18 @@ class PCGSolver:
             self.upper_sum = ti.field(float, n)
             self.row_start = ti.field(ti.i32, n + 1)
             self.row_mid = ti.field(ti.i32, n)   # first entry after the diagonal
+            self.row_end = ti.field(ti.i32, n)   # one past the row's last entry
             if self.eisenstat:
                 self.t = ti.field(float, n)      # (P + L^T)^-1 p^: the search direction in x
             if self.deflate:
                 self.deflation = BlockDeflation(self.ps, deflation_block)
             self.col = ti.field(ti.i32, nnz)
             self.val = ti.field(float, nnz)      # A_qc (negative off-diagonals)
+        self.workers = 2 if (workers == 2 and self.eisenstat) else 1
+        if self.workers == 2:                    # two domains and a separator (two_domain.py)
+            self.ps.two_domains = True
+            self.two_domain = TwoDomainSolve(self)
+            self.kernel_choice = KernelChoice(ti.lang.impl.current_cfg().cpu_max_num_threads >= 2)
         self.iterations = 0
         self.residual = 0.0
 
@@ -135,6 +148,7 @@ class PCGSolver:
                                 e += 1
                     if ti.static(half == 0):
                         self.row_mid[q] = e
+            self.row_end[q] = e
         self.row_start[m] = e
 
     @ti.func
@@ -534,6 +548,23 @@ class PCGSolver:
         it, bb, rr = int(s[ITERATIONS]), s[1], s[2]
         return it, (float(np.sqrt(rr / bb)) if bb > 0 else 0.0)
 
+    def _solve_two_domains(self, tol: float):
+        """The two-domain solve on two cores or one, as KernelChoice says (the same bits either way)."""
+        choice = self.kernel_choice
+        parallel = choice.next()
+        warm = int(self.warm_start)
+        t0 = time.perf_counter()
+        it, res, checks, aborted = self.two_domain.run(tol, self.max_iterations, warm, int(parallel))
+        if aborted:
+            choice.aborted()
+            log.warning("the two-worker pressure solve waited seconds at a barrier (the second core did not run "
+                        "alongside the first); solving on one core from now on")
+            it, res, checks, _ = self.two_domain.run_one_core(tol, self.max_iterations, warm)
+        else:
+            choice.record(parallel, time.perf_counter() - t0, int(it))
+        self.two_domain.scatter_solution()
+        return it, res, checks
+
     def reordered(self):
         """The particles were permuted (ParticleSystem.reorder_fluid): nothing kept depends on their order."""
 
@@ -541,7 +572,10 @@ class PCGSolver:
         tol = self.tolerance
         if self.serial:
             self.ps.build_elimination_order()
-            if self.eisenstat:
+            if self.workers == 2:
+                it, res, checks = self._solve_two_domains(tol)
+                self.true_residual_checks = int(checks)
+            elif self.eisenstat:
                 it, res, checks = self._solve_eisenstat(tol, self.max_iterations, int(self.warm_start))
                 self.true_residual_checks = int(checks)
             else:
@@ -620,6 +654,11 @@ class DirectSolver:
 # rebuilt every 5 steps) the deflated MIC(0) wins 1.27x at 150k and 1.33x at 300k, so ``auto`` never picks AMG.
 DEFLATION_MIN_PARTICLES = 30_000
 DEFLATION_BLOCK = 6
+
+# Two domains and a separator on two cores (two_domain.py) from this many particles: the dam break's whole step,
+# tools/bench.py, 2 threads, alternating runs, ms per step one domain / two: 1k 2.26 / 2.6-2.8, 2k 4.2-4.6 / 3.5-3.8,
+# 3k 5.3-6.4 / 4.3-4.6, 5k 8.6-9.3 / 6.2-7.7 (PPE iterations 19 / 21, 23 / 26, 25 / 29, 28 / 33).
+TWO_DOMAIN_MIN_PARTICLES = 2_000
 
 
 @ti.data_oriented
@@ -798,6 +837,18 @@ def resolve_deflation_block(cfg, num_particles: int, precision: str = "f64") -> 
     return DEFLATION_BLOCK if num_particles >= DEFLATION_MIN_PARTICLES else 0   # PCGSolver: MIC(0) path only
 
 
+def resolve_workers(cfg, num_particles: int, parallel: bool = False, threads: int | None = None) -> int:
+    """mps.pressure_solver.workers with 'auto' resolved: 2 (two domains, two_domain.py) from
+    TWO_DOMAIN_MIN_PARTICLES on the CPU path with MIC(0) when Taichi runs 2 or more CPU threads (``threads``:
+    None = Taichi's setting), else 1."""
+    if cfg.workers != "auto":
+        return int(cfg.workers)
+    if threads is None:
+        threads = ti.lang.impl.current_cfg().cpu_max_num_threads
+    ok = not parallel and cfg.preconditioner == "mic" and resolve_method(cfg) == "pcg" and threads >= 2
+    return 2 if ok and num_particles >= TWO_DOMAIN_MIN_PARTICLES else 1
+
+
 def make_pressure_solver(fluid, cfg, arch: str = "cpu", parallel: bool | None = None, precision: str = "f64"):
     """The solver of ``cfg.method`` ('auto' resolved); its ``method`` attribute names the one chosen.
     ``parallel``: the PCG's parallel (GPU) path; None = by arch (tests force it on the CPU)."""
@@ -812,6 +863,7 @@ def make_pressure_solver(fluid, cfg, arch: str = "cpu", parallel: bool | None = 
     else:
         solver = PCGSolver(fluid, cfg.tolerance, cfg.max_iterations, cfg.warm_start, serial=not parallel,
                            preconditioner=cfg.preconditioner, mic_tau=cfg.mic_tau,
-                           deflation_block=resolve_deflation_block(cfg, fluid.ps.n, precision))
+                           deflation_block=resolve_deflation_block(cfg, fluid.ps.n, precision),
+                           workers=resolve_workers(cfg, fluid.ps.n, parallel))
     solver.method = method
     return solver

@@ -1,0 +1,172 @@
+"""Two domains and a separator: MIC(0)-PCG on two cores (taichi_mps/fluid/two_domain.py, issue 8).
+
+The elimination order lists domain 0, domain 1, then a separator ceil(re / l0) order cells wide, so no row of one
+domain couples to a row of the other. The two-worker kernel and its one-core twin do the same arithmetic in the
+same order (sums per worker, then worker 0's + worker 1's), so they must agree to the bit; both must give the
+sparse Cholesky pressure to the accuracy the tolerance allows (1e-10 relative residual: 1e-7 of max p here, as in
+tests/test_solvers.py).
+"""
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from taichi_mps.backend import init_taichi
+from taichi_mps.config import ConfigError, case_from_dict, load_case
+
+CASE = Path(__file__).resolve().parents[1] / "cases" / "dam_break.yaml"
+
+
+def dam_break(*over):
+    """The dam break at l0 = 4 mm (5.0k particles, 3.9k rows in the order) with a 1e-10 PPE tolerance."""
+    return load_case(CASE, ["mps.pressure_solver.tolerance=1e-10", "backend.threads=2", *over])
+
+
+def assembled(sim, steps=3):
+    """The simulation after ``steps`` steps, with the next step's PPE assembled and ordered."""
+    for _ in range(steps):
+        sim.step()
+    ps, fluid = sim.ps, sim.fluid
+    dt = sim.choose_dt(None)
+    ps.build_neighbour_list()
+    fluid.predict(dt)
+    ps.build_neighbour_list()
+    fluid.assemble_ppe(dt)
+    ps.build_elimination_order()
+    return ps, fluid, sim.solver
+
+
+def solve_both(ps, solver):
+    """Solve with the two-worker kernel and with its one-core twin from the same warm start."""
+    p0 = ps.pressure.to_numpy()
+    out = {}
+    for name, kernel in (("two", solver.two_domain.run_two_cores), ("one", solver.two_domain.run_one_core)):
+        ps.pressure.from_numpy(p0)
+        it, res, _, aborted = kernel(solver.tolerance, solver.max_iterations, 1)
+        solver.two_domain.scatter_solution()
+        out[name] = (int(it), float(res), int(aborted), ps.pressure.to_numpy())
+    return out
+
+
+@pytest.mark.parametrize("deflation_block", [0, 4])
+def test_two_workers_give_the_one_core_bits_and_the_direct_pressure(deflation_block):
+    """The order: domains of balanced size (within 10 % of the larger), a thin separator, and no row of domain 0
+    with an entry in domain 1 (the workers' independence); then the same iterations and pressure bits from both
+    kernels, a true residual within the tolerance and the direct solver's pressure to 1e-7 of its maximum."""
+    from taichi_mps.fluid.ppe import DirectSolver
+    from taichi_mps.simulation import Simulation
+
+    init_taichi("cpu", "f64", 2)
+    sim = Simulation(dam_break("mps.pressure_solver.workers=2",
+                               f"mps.pressure_solver.deflation_block={deflation_block}"))
+    assert sim.solver.workers == 2 and sim.ps.two_domains and sim.solver.deflate == (deflation_block > 0)
+    ps, fluid, solver = assembled(sim)
+    out = solve_both(ps, solver)
+    _, n0, n1, ns = ps.domain_split.to_numpy()
+    m = ps.num_ordered[None]
+    assert n0 + n1 + ns == m and min(n0, n1) > 0.9 * max(n0, n1) and ns < 0.15 * m, (n0, n1, ns)
+    cols = solver.col.to_numpy()
+    for q in range(m):                       # the CSR the last (one-core) solve gathered
+        row = cols[solver.row_start[q]:solver.row_end[q]]
+        if q < n0:
+            assert not np.any((row >= n0) & (row < n0 + n1)), q
+        elif q < n0 + n1:
+            assert not np.any(row < n0), q
+    two, one = out["two"], out["one"]
+    assert two[2] == 0 and one[2] == 0                       # no barrier timed out
+    assert two[0] == one[0] > 0 and two[1] == one[1] <= 1e-10
+    assert np.array_equal(two[3], one[3])
+    if deflation_block:
+        assert solver.deflation.ok[None] == 1
+    DirectSolver(fluid).solve()
+    ref = ps.pressure.to_numpy()
+    assert np.abs(two[3] - ref).max() < 1e-7 * np.abs(ref).max()
+
+
+def test_a_timed_out_barrier_falls_back_to_one_core_with_the_same_bits():
+    """With a spin limit of 0 the first worker to reach a barrier gives up at once: the solve reports the abort,
+    the solver solves the same system with the one-core kernel (same bits as a normal solve) and stays on one
+    core."""
+    from taichi_mps.simulation import Simulation
+
+    init_taichi("cpu", "f64", 2)
+    sim = Simulation(dam_break("mps.pressure_solver.workers=2"))
+    ps, fluid, solver = assembled(sim, steps=1)
+    p0 = ps.pressure.to_numpy()
+    it_ref, res_ref = solver.solve()
+    p_ref = ps.pressure.to_numpy()
+    ps.pressure.from_numpy(p0)
+    solver.two_domain.spin_limit = 0
+    choice = solver.kernel_choice
+    choice.calls = {True: 5, False: 5}        # past the first measurements: the next solve is a two-worker one
+    choice.parallel, choice.since = True, 0
+    assert choice.next()
+    it, res = solver.solve()
+    assert solver.kernel_choice.aborts == 1 and not solver.kernel_choice.next()
+    assert (it, res) == (it_ref, res_ref) and np.array_equal(ps.pressure.to_numpy(), p_ref)
+
+
+def test_steps_on_two_cores_repeat_the_one_core_run_and_follow_the_one_domain_run():
+    """8 steps with workers: 2 on two cores (the kernel chosen by timing) and forced onto one core: the same
+    state to the bit. Against the one-domain order (workers: 1) the positions agree to what the 1e-10 tolerance
+    allows (< 1e-9 l0, the bound of the deflation test in tests/test_solvers.py)."""
+    from taichi_mps.simulation import Simulation
+
+    init_taichi("cpu", "f64", 2)
+    pos = {}
+    for name, workers in (("two", 2), ("one_core", 2), ("one_domain", 1)):
+        sim = Simulation(dam_break(f"mps.pressure_solver.workers={workers}"))
+        if name == "one_core":
+            sim.solver.kernel_choice.two_cores = False
+        for _ in range(8):
+            sim.step()
+        pos[name] = sim.ps.pos.to_numpy()
+        if name == "two":
+            assert sim.solver.kernel_choice.calls[True] >= 2
+    assert np.array_equal(pos["two"], pos["one_core"])
+    assert np.abs(pos["two"] - pos["one_domain"]).max() < 1e-9 * 0.004
+
+
+def test_kernel_choice_follows_the_measured_cost():
+    """KernelChoice: both kernels twice first, then the cheaper per iteration; the other one is probed after
+    ``interval`` solves, the interval doubling while the choice holds; a loss switches at once; no second core: the
+    one-core kernel only."""
+    from taichi_mps.fluid.two_domain import KernelChoice
+
+    c = KernelChoice(True)
+    cost = {True: 1.0, False: 2.0}
+    seq = []
+    for _ in range(120):
+        k = c.next()
+        seq.append(k)
+        c.record(k, cost[k] * 12, 10)
+    assert seq[:4] == [True, True, False, False] and c.parallel
+    probes = [i for i, k in enumerate(seq) if not k and i >= 4]
+    assert probes == [4 + 32, 4 + 32 + 1 + 64]       # after 32 two-worker solves, then 64
+    cost[True] = 5.0                                  # another process takes a core
+    k = c.next()
+    c.record(k, cost[k] * 12, 10)
+    assert k and not c.parallel and not c.next()
+    assert not KernelChoice(False).next()
+
+
+def test_workers_auto_and_bad_values():
+    """workers: auto is 2 from TWO_DOMAIN_MIN_PARTICLES with 2+ threads on the CPU path, else 1; 3, 'two', jacobi,
+    a direct solver or a GPU arch with 2 are refused with the key named."""
+    from taichi_mps.fluid.ppe import TWO_DOMAIN_MIN_PARTICLES, resolve_workers
+
+    cfg = dam_break().mps.pressure_solver
+    assert cfg.workers == "auto"
+    assert resolve_workers(cfg, TWO_DOMAIN_MIN_PARTICLES, threads=2) == 2
+    assert resolve_workers(cfg, TWO_DOMAIN_MIN_PARTICLES - 1, threads=2) == 1
+    assert resolve_workers(cfg, TWO_DOMAIN_MIN_PARTICLES, threads=1) == 1
+    assert resolve_workers(cfg, TWO_DOMAIN_MIN_PARTICLES, parallel=True, threads=2) == 1
+    base = {"domain": {"tank": {"width": 0.1, "height": 0.12}, "particle_spacing": 0.005},
+            "fluid": {"blocks": [{"x": [0.0, 0.1], "y": [0.0, 0.1]}]}, "time": {"end": 1.0}}
+    for bad, arch in (({"workers": 3}, "cpu"), ({"workers": "two"}, "cpu"),
+                      ({"workers": 2, "preconditioner": "jacobi"}, "cpu"), ({"workers": 2, "method": "direct"}, "cpu"),
+                      ({"workers": 2}, "cuda")):
+        data = dict(base, mps={"pressure_solver": bad}, backend={"arch": arch})
+        with pytest.raises(ConfigError) as exc:
+            case_from_dict(data)
+        assert "mps.pressure_solver.workers" in str(exc.value), bad
