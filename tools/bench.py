@@ -17,7 +17,9 @@
 Every row also gives kernel launches per step (by kernel in the JSON; Python field reads such as
 ``field[None]`` go through Taichi's accessors and are not counted there), host reads per step (``host_reads``:
 ``field[None]``, ``field[i]`` and ``to_numpy`` from Python, each a device sync on a GPU), ``init_s`` (building the Simulation) and
-``first_step_s`` (the first step: compiling or loading every kernel) apart from the stepping.
+``first_step_s`` (the first step: compiling or loading every kernel) apart from the stepping, and ``2-core``: the
+share of the timed steps' pressure solves that ran on two workers (``mps.pressure_solver.workers`` 2: the solver
+moves a solve to one core when no core is free or one core measures faster; '-': a one-domain solve).
 
 Each configuration runs in its own process (clean peak memory, no JIT cache effects between runs):
 the dam break of cases/dam_break.yaml with the particle spacing chosen for the requested total number
@@ -172,12 +174,14 @@ def worker(cfg: dict) -> dict:
     n = cfg["steps"]
     its = []
     launches.active = reads.active = True
+    on = dict(getattr(sim.solver, "solves_on", {True: 0, False: 0}))
     t0 = time.perf_counter()
     for _ in range(n):
         sim.step()
         its.append(sim.last_ppe[0])
     ti.sync()
     wall = time.perf_counter() - t0
+    on = {k: v - on[k] for k, v in getattr(sim.solver, "solves_on", {True: 0, False: 0}).items()}
     launches.active = reads.active = False
     profile = None
     if cfg.get("profile"):
@@ -223,6 +227,7 @@ def worker(cfg: dict) -> dict:
             "init_s": t_init, "first_step_s": t_first, "launches_per_step": sum(per_step.values()),
             "host_reads_per_step": reads.n / n, "gpu_paths": sim.gpu_paths,
             "launches": per_step, "profile": profile, **amg,
+            "ppe_workers": getattr(sim.solver, "workers", 1), "two_core_solves": on[True], "one_core_solves": on[False],
             "sim_time_at_end": sim.t, "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
 
 
@@ -309,7 +314,7 @@ def run_config(cfg: dict) -> dict:
 
 HEADER = (f"{'N':>7} {'fluid':>6} {'scheme':>8} {'solver':>6} {'prec':>4} {'ms/step':>8} {'p-steps/s':>10} {'PPE it':>7} "
           f"{'nbr':>6} {'expl':>6} {'asm':>6} {'solve':>7} {'proj':>6} {'launch':>6} {'init s':>6} {'1st s':>6} {'MB':>6} "
-          f"{'B/part':>6}")
+          f"{'B/part':>6} {'2-core':>6}")
 
 
 def format_row(r) -> str:
@@ -321,7 +326,15 @@ def format_row(r) -> str:
             f"{r['particle_steps_per_s']:>10.0f} {r['ppe_iterations']:>7.0f} {p['neighbours']:>6.2f} "
             f"{p['explicit']:>6.2f} {p['ppe_assembly']:>6.2f} {p['ppe_solve']:>7.2f} {p['projection']:>6.2f} "
             f"{r['launches_per_step']:>6.1f} {r['init_s']:>6.2f} {r['first_step_s']:>6.2f} {r['peak_rss_mb']:>6.0f} "
-            f"{r.get('field_bytes_per_particle', float('nan')):>6.0f}")
+            f"{r.get('field_bytes_per_particle', float('nan')):>6.0f} {two_core_share(r):>6}")
+
+
+def two_core_share(r) -> str:
+    """Share of the timed steps' pressure solves that ran on two workers ('-' for a one-domain solver)."""
+    if r.get("ppe_workers", 1) != 2:
+        return "-"
+    total = r.get("two_core_solves", 0) + r.get("one_core_solves", 0)
+    return f"{r.get('two_core_solves', 0) / total:.0%}" if total else "?"
 
 
 def scaling_exponent(rows):

@@ -116,6 +116,7 @@ class PCGSolver:
             self.ps.two_domains = True
             self.two_domain = TwoDomainSolve(self)
             self.kernel_choice = KernelChoice(ti.lang.impl.current_cfg().cpu_max_num_threads >= 2)
+            self.solves_on = {True: 0, False: 0}   # solves on two workers / on one (KernelChoice)
         self.iterations = 0
         self.residual = 0.0
 
@@ -553,6 +554,7 @@ class PCGSolver:
         choice = self.kernel_choice
         parallel = choice.next()
         warm = int(self.warm_start)
+        self.solves_on[parallel] += 1
         t0 = time.perf_counter()
         it, res, checks, aborted = self.two_domain.run(tol, self.max_iterations, warm, int(parallel))
         if aborted:

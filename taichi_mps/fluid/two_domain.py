@@ -460,11 +460,11 @@ class TwoDomainSolve:
         return self._run(tol, max_it, warm, 1, self.spin_limit)
 
 class KernelChoice:
-    """Which kernel runs the next solve, ``run`` (two cores) or ``run_one_core``: both give the same bits, so the
-    choice is about speed only, and it is made by measuring. Another process on the cores stalls the spinning
-    workers (two such runs on two cores: 2.5x slower steps), so the two-worker kernel is used while it is the
-    faster per iteration, and the other one is tried again every ``interval`` solves (doubling, up to 1024, while
-    the choice holds)."""
+    """Which kernel runs the next solve, two workers or one: both give the same bits, so the choice is about speed
+    only. Another process on the cores stalls the spinning workers (two such runs on two cores: 2.5x slower steps),
+    so the two-worker kernel runs while it is the faster per iteration as measured, and the other kernel is tried
+    again every ``interval`` solves (doubling, up to 1024, while the choice holds). (Linux's runnable-thread count
+    was tried as a cheaper signal: it read 0 free cores on the idle machine a third of the time.)"""
 
     def __init__(self, two_cores: bool):
         self.two_cores = bool(two_cores)
