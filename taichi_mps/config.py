@@ -98,7 +98,7 @@ class PressureSolverConfig:
     #   blocks of this many l0 cells a side; 0: off; auto: 6 from 30k particles (DEFLATION_MIN_PARTICLES), else 0
     workers: Union[Literal["auto"], int] = "auto"   # pcg with mic on the CPU: 2 = two domains and a separator,
     #   solved on two cores (one when another process holds them: the same bits); 1 = one domain on one core;
-    #   auto: 2 from 2000 particles (TWO_DOMAIN_MIN_PARTICLES) when backend.threads is not 1, else 1
+    #   auto: 2 from 6000 particles (TWO_DOMAIN_MIN_PARTICLES) when backend.threads is not 1, else 1
 
 
 @dataclass(frozen=True)

@@ -98,8 +98,8 @@ def test_a_timed_out_barrier_falls_back_to_one_core_with_the_same_bits():
     ps.pressure.from_numpy(p0)
     solver.two_domain.spin_limit = 0
     choice = solver.kernel_choice
-    choice.calls = {True: 5, False: 5}        # past the first measurements: the next solve is a two-worker one
-    choice.parallel, choice.since = True, 0
+    choice.compiled, choice.parallel = True, True   # past the first measurements: the next solve is a two-worker one
+    choice.samples[False] = [1.0] * choice.PROBE
     assert choice.next()
     it, res = solver.solve()
     assert solver.kernel_choice.aborts == 1 and not solver.kernel_choice.next()
@@ -122,31 +122,37 @@ def test_steps_on_two_cores_repeat_the_one_core_run_and_follow_the_one_domain_ru
             sim.step()
         pos[name] = sim.ps.pos.to_numpy()
         if name == "two":
-            assert sim.solver.kernel_choice.calls[True] >= 2
+            assert sim.solver.solves_on[True] >= 4     # all but the 3 one-core solves at the start
     assert np.array_equal(pos["two"], pos["one_core"])
     assert np.abs(pos["two"] - pos["one_domain"]).max() < 1e-9 * 0.004
 
 
 def test_kernel_choice_follows_the_measured_cost():
-    """KernelChoice: both kernels twice first, then the cheaper per iteration; the other one is probed after
-    ``interval`` solves, the interval doubling while the choice holds; a loss switches at once; no second core: the
-    one-core kernel only."""
+    """KernelChoice: the compiling two-worker solve, 3 one-core solves, then two workers while their median cost per
+    iteration (last 8) stays below one core's: one slow solve changes nothing, a lasting slow-down moves the run to
+    one core within 5 solves; from there 3 two-worker solves are tried after 32 solves, then 64 while they lose, and
+    the run goes back once they win; no second core: one core only."""
     from taichi_mps.fluid.two_domain import KernelChoice
 
     c = KernelChoice(True)
     cost = {True: 1.0, False: 2.0}
-    seq = []
-    for _ in range(120):
+
+    def solve(i=None, slow=1.0):
         k = c.next()
-        seq.append(k)
-        c.record(k, cost[k] * 12, 10)
-    assert seq[:4] == [True, True, False, False] and c.parallel
-    probes = [i for i, k in enumerate(seq) if not k and i >= 4]
-    assert probes == [4 + 32, 4 + 32 + 1 + 64]       # after 32 two-worker solves, then 64
+        c.record(k, cost[k] * slow * 12, 10)
+        return k
+
+    seq = [solve(slow=3.0 if i == 50 else 1.0) for i in range(100)]   # one noisy solve at i = 50
+    assert seq[:4] == [True, False, False, False] and all(seq[4:]) and c.parallel
     cost[True] = 5.0                                  # another process takes a core
-    k = c.next()
-    c.record(k, cost[k] * 12, 10)
-    assert k and not c.parallel and not c.next()
+    n = next(n for n in range(1, 20) if not solve() and not c.parallel)
+    assert n <= 5
+    seq = [solve() for _ in range(120)]
+    assert [i for i, k in enumerate(seq) if k] == [31, 32, 33, 34 + 64, 35 + 64, 36 + 64] and not c.parallel
+    cost[True] = 1.0                                  # the core is free again
+    seq = [solve() for _ in range(200)]
+    first = seq.index(True)
+    assert all(seq[first:]) and c.parallel
     assert not KernelChoice(False).next()
 
 

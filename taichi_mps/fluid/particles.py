@@ -216,7 +216,9 @@ class ParticleSystem:
 
     @ti.kernel
     def build_elimination_order(self):
-        """Order of the pressure solve: counting sort of the non-ghost particles on l0-sized cells."""
+        """Order of the pressure solve: counting sort of the non-ghost particles on l0-sized cells (two domains and
+        a separator with ``two_domains``: the split column from the particles' column counts, then the cells'
+        places in that order as the keys)."""
         for i in range(self.n):
             self.order_key[i] = -1
             self.order_rank[i] = -1
@@ -254,14 +256,7 @@ class ParticleSystem:
                     self.order_sort_key[i] = self.two_domain_key(self.order_key[i], self.domain_split[0])
         self.sort_by_key(self.order_sort_key, self.num_order_cells, self.order_count, self.order_start, self.order)
         self.num_ordered[None] = self.order_start[self.num_order_cells]
-        if ti.static(self.two_domains):
-            rows = self.num_order_cells // self.order_shape[0]
-            s = self.domain_split[0]
-            n01 = self.order_start[(self.order_shape[0] - self.separator_width) * rows]
-            self.domain_split[1] = self.order_start[s * rows]
-            self.domain_split[2] = n01 - self.domain_split[1]
-            self.domain_split[3] = self.num_ordered[None] - n01
-        if ti.static(self.two_domains):
+        if ti.static(self.two_domains):   # the rows of domain 0, domain 1 and the separator
             rows = self.num_order_cells // self.order_shape[0]
             s = self.domain_split[0]
             n01 = self.order_start[(self.order_shape[0] - self.separator_width) * rows]

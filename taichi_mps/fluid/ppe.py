@@ -6,9 +6,11 @@ k-th neighbour j. Rows outside the system hold p = 0.
 * ``pcg``: conjugate gradients on persistent fields, preconditioned with MIC(0) on the CPU (Jacobi on request),
   warm-started from the last pressure. MIC(0) runs in Eisenstat's form (``_solve_eisenstat``: two triangular
   sweeps per iteration and no product with A; 1.24-1.31x faster per solve at 5k-20k particles, same
-  iterations +1, ``tools/ppe_study.py --forms``). On the CPU the whole solve is one kernel with serial loops: at the sizes we run, a kernel
+  iterations +1, ``tools/ppe_study.py --forms``). On the CPU the whole solve is one kernel: at the sizes we run, a kernel
   launch with a parallel loop (~100 us) costs more than a full matrix-vector product on one core, and the
-  fixed summation order makes the result bit-reproducible. On GPUs (the parallel path, ``serial=False``) each
+  fixed summation order makes the result bit-reproducible. With ``workers`` 2 (auto: from TWO_DOMAIN_MIN_PARTICLES
+  on 2+ threads) the order has two domains and a separator and the kernel runs on two cores, meeting at spin
+  barriers (two_domain.py); otherwise its loops are serial. On GPUs (the parallel path, ``serial=False``) each
   iteration is one kernel of parallel loops, preconditioned with a multicolour SSOR (symmetric Gauss-Seidel) sweep
   on the search-cell grid (the parallel stand-in for MIC(0); Jacobi on request).
 * ``direct``: Taichi's sparse Cholesky (Eigen LLT) on a freshly built matrix; the reference solution.
@@ -111,7 +113,8 @@ class PCGSolver:
                 self.deflation = BlockDeflation(self.ps, deflation_block)
             self.col = ti.field(ti.i32, nnz)
             self.val = ti.field(float, nnz)      # A_qc (negative off-diagonals)
-        self.workers = 2 if (workers == 2 and self.eisenstat) else 1
+        wide = self.ps.order_shape[0] > 2 * self.ps.separator_width + 2   # room for two domains beside the separator
+        self.workers = 2 if (workers == 2 and self.eisenstat and wide) else 1
         if self.workers == 2:                    # two domains and a separator (two_domain.py)
             self.ps.two_domains = True
             self.two_domain = TwoDomainSolve(self)
@@ -658,9 +661,11 @@ DEFLATION_MIN_PARTICLES = 30_000
 DEFLATION_BLOCK = 6
 
 # Two domains and a separator on two cores (two_domain.py) from this many particles: the dam break's whole step,
-# tools/bench.py, 2 threads, alternating runs, ms per step one domain / two: 1k 2.26 / 2.6-2.8, 2k 4.2-4.6 / 3.5-3.8,
-# 3k 5.3-6.4 / 4.3-4.6, 5k 8.6-9.3 / 6.2-7.7 (PPE iterations 19 / 21, 23 / 26, 25 / 29, 28 / 33).
-TWO_DOMAIN_MIN_PARTICLES = 2_000
+# tools/bench.py, 2 threads, runs alternating with the one-domain solver, ms per step one domain / two: 5k 8.3-8.8
+# / 6.6-10.3 (a wash: the two-worker solves vary 2x from run to run at this size), 9k 15.0-16.1 / 10.3-12.2 when on
+# two cores, 20k 36-44 / 26-34, 40k 76-89 / 55-68, 80k 164-176 / 127-132 (PPE iterations 28 / 33, 33 / 38, 41 / 49,
+# 29 / 35 and 29 / 36 deflated); at 1k-3k forced onto two cores 2.3 / 2.6-2.8, 4.2-4.6 / 3.5-3.8, 5.3-6.4 / 4.3-4.6.
+TWO_DOMAIN_MIN_PARTICLES = 6_000
 
 
 @ti.data_oriented

@@ -461,16 +461,30 @@ class TwoDomainSolve:
 
 class KernelChoice:
     """Which kernel runs the next solve, two workers or one: both give the same bits, so the choice is about speed
-    only. Another process on the cores stalls the spinning workers (two such runs on two cores: 2.5x slower steps),
-    so the two-worker kernel runs while it is the faster per iteration as measured, and the other kernel is tried
-    again every ``interval`` solves (doubling, up to 1024, while the choice holds). (Linux's runnable-thread count
-    was tried as a cheaper signal: it read 0 free cores on the idle machine a third of the time.)"""
+    only, made from the measured cost per iteration. Another process on the cores stalls the spinning workers
+    (two such runs on two cores: 2.5x slower steps); a one-core solve between two-worker ones costs those that
+    follow (each worker's half of the matrix has to come back into its core's cache: at 9k particles alternating
+    runs measured 130-480 us per iteration against 125-150 us on two cores alone, 205 us on one). Hence:
+
+    * at the start, after the two-worker solve that compiles, ``PROBE`` one-core solves give the one-core cost;
+    * on two workers, the run stays there while the median of the last ``WINDOW`` solves is below ``MARGIN`` times
+      that cost, and moves to one core when they are not (a lasting slow-down: another process took a core);
+    * on one core (whose cost is then measured at every solve), ``PROBE`` two-worker solves are tried after
+      ``interval`` solves (doubling, up to 1024, while they lose) and the run goes back when their median wins.
+    """
+
+    PROBE = 3
+    WINDOW = 8
+    MARGIN = 2.0   # leave two workers when twice as slow as one core: on the idle machine the medians of 8 crossed
+    #                1.0 and 1.3 by noise alone at 5k-9k particles (3-70 % of the solves left on two workers), while
+    #                another process on the cores makes them 3x slower or worse
 
     def __init__(self, two_cores: bool):
         self.two_cores = bool(two_cores)
-        self.parallel = self.two_cores
-        self.cost = {True: None, False: None}     # seconds per (iteration + 2) of the last solve of each kernel
-        self.calls = {True: 0, False: 0}
+        self.parallel = True                      # the kernel in use
+        self.samples = {True: [], False: []}      # seconds per (iteration + 2), newest last
+        self.compiled = False
+        self.probing = 0                          # two-worker solves left in the current probe
         self.interval = 32
         self.since = 0
         self.aborts = 0
@@ -479,32 +493,46 @@ class KernelChoice:
         """True: the two-worker kernel."""
         if not self.two_cores:
             return False
-        for k in (True, False):                   # each kernel twice (the first call compiles)
-            if self.calls[k] < 2:
-                return k
-        if self.since >= self.interval:
-            return not self.parallel
-        return self.parallel
+        if not self.compiled:
+            return True
+        if len(self.samples[False]) < self.PROBE:
+            return False
+        if not self.parallel and self.probing == 0 and self.since >= self.interval:
+            self.probing = self.PROBE
+            self.samples[True] = []
+        return True if self.probing else self.parallel
+
+    @staticmethod
+    def _median(v):
+        v = sorted(v)
+        return v[len(v) // 2]
 
     def record(self, parallel: bool, seconds: float, iterations: int):
-        """The wall time of a solve with ``iterations`` iterations on kernel ``parallel``."""
-        self.calls[parallel] += 1
-        if self.calls[parallel] < 2:              # the first call compiles
+        """The wall time of a solve with ``iterations`` iterations on the kernel ``next`` chose."""
+        if not self.compiled:                     # the first call compiles
+            self.compiled = True
             return
-        self.cost[parallel] = seconds / (iterations + 2)
-        if self.cost[True] is None or self.cost[False] is None:
+        v = self.samples[parallel]
+        v.append(seconds / (iterations + 2))
+        del v[:-self.WINDOW]
+        one = self.samples[False]
+        if len(one) < self.PROBE:
             return
-        best = self.cost[True] < self.cost[False]
-        if parallel == self.parallel:
+        if self.probing:
+            self.probing -= 1
+            if self.probing == 0:
+                self.since = 0
+                if self._median(self.samples[True]) < self._median(one):
+                    self.parallel = True
+                else:
+                    self.interval = min(2 * self.interval, 1024)
+        elif self.parallel:
+            if len(self.samples[True]) >= self.PROBE and self._median(self.samples[True]) > self.MARGIN * self._median(one):
+                self.parallel = False
+                self.since = 0
+                self.interval = 32
+        else:
             self.since += 1
-        else:                                     # the first measurement of the other kernel, or a probe
-            self.since = 0
-            if best == self.parallel and self.calls[parallel] > 2:
-                self.interval = min(2 * self.interval, 1024)
-        if best != self.parallel:
-            self.parallel = best
-            self.since = 0
-            self.interval = 32
 
     def aborted(self):
         """The second worker did not run alongside the first for seconds: one core from now on."""
