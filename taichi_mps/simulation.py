@@ -269,7 +269,8 @@ class Simulation:
                          f"(l0 = {self.l0:g} m, {m.scheme}, PPE {self.solver.method}"
                          + (" from 'auto'" if m.pressure_solver.method == "auto" else "")
                          + (f", deflation on {self.solver.deflation.block} l0 blocks"
-                            if getattr(self.solver, "deflate", False) else "") + ")")
+                            if getattr(self.solver, "deflate", False) else "")
+                         + (", two domains on two cores" if getattr(self.solver, "workers", 1) == 2 else "") + ")")
         if self.dem is not None:
             parts.append(f"{self.dem.num_bodies} cylinders (DEM sub-step {self.dem.dt_dem:.3g} s)")
         if self.coupling is not None:

@@ -123,6 +123,7 @@ def test_steps_on_two_cores_repeat_the_one_core_run_and_follow_the_one_domain_ru
         pos[name] = sim.ps.pos.to_numpy()
         if name == "two":
             assert sim.solver.solves_on[True] >= 4     # all but the 3 one-core solves at the start
+            assert "two domains on two cores" in sim.describe()
     assert np.array_equal(pos["two"], pos["one_core"])
     assert np.abs(pos["two"] - pos["one_domain"]).max() < 1e-9 * 0.004
 
