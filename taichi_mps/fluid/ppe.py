@@ -25,13 +25,12 @@ Convergence test: |b - A p| <= tolerance |b| (2-norms over the rows in the syste
 """
 
 import logging
+import time
 
 import numpy as np
 import taichi as ti
 
 from .deflation import BlockDeflation
-import time
-
 from .two_domain import KernelChoice, TwoDomainSolve
 
 log = logging.getLogger(__name__)
@@ -128,8 +127,14 @@ class PCGSolver:
     def gather_ordered_system(self, warm):
         """Copy the PPE rows into cell-ordered CSR; rows outside the system are identity rows."""
         m = self.ps.num_ordered[None]
-        e = 0
-        for q in range(m):
+        self.row_start[m] = self.gather_rows(0, m, 0, warm)
+
+    @ti.func
+    def gather_rows(self, lo, hi, e0, warm):
+        """Ordered rows [lo, hi) into CSR from entry e0 (the two-domain solve gathers each domain from its own
+        e0); returns one past the last entry."""
+        e = e0
+        for q in range(lo, hi):
             i = self.ps.order[q]
             self.row_start[q] = e
             self.row_mid[q] = e
@@ -153,7 +158,7 @@ class PCGSolver:
                     if ti.static(half == 0):
                         self.row_mid[q] = e
             self.row_end[q] = e
-        self.row_start[m] = e
+        return e
 
     @ti.func
     def scatter_solution(self):
@@ -846,14 +851,13 @@ def resolve_deflation_block(cfg, num_particles: int, precision: str = "f64") -> 
 
 def resolve_workers(cfg, num_particles: int, parallel: bool = False, threads: int | None = None) -> int:
     """mps.pressure_solver.workers with 'auto' resolved: 2 (two domains, two_domain.py) from
-    TWO_DOMAIN_MIN_PARTICLES on the CPU path with MIC(0) when Taichi runs 2 or more CPU threads (``threads``:
-    None = Taichi's setting), else 1."""
+    TWO_DOMAIN_MIN_PARTICLES on the CPU path when Taichi runs 2 or more CPU threads (``threads``: None = Taichi's
+    setting), else 1. PCGSolver runs two domains only with MIC(0) in Eisenstat's form."""
     if cfg.workers != "auto":
         return int(cfg.workers)
     if threads is None:
         threads = ti.lang.impl.current_cfg().cpu_max_num_threads
-    ok = not parallel and cfg.preconditioner == "mic" and resolve_method(cfg) == "pcg" and threads >= 2
-    return 2 if ok and num_particles >= TWO_DOMAIN_MIN_PARTICLES else 1
+    return 2 if not parallel and threads >= 2 and num_particles >= TWO_DOMAIN_MIN_PARTICLES else 1
 
 
 def make_pressure_solver(fluid, cfg, arch: str = "cpu", parallel: bool | None = None, precision: str = "f64"):

@@ -33,7 +33,7 @@ ARRIVALS, ABORT, LIMIT = 16, 48, 32   # slots of sync, on separate cache lines
 
 @ti.data_oriented
 class TwoDomainSolve:
-    """The two-worker kernel of a ``PCGSolver`` (serial CSR fields, MIC(0), Eisenstat's form, undeflated)."""
+    """The two-worker kernel of a ``PCGSolver`` (its serial CSR fields, MIC(0) in Eisenstat's form, deflated or not)."""
 
     def __init__(self, solver, spin_limit: int = SPIN_LIMIT):   # spin_limit: a test lowers it to force an abort
         self.s = solver
@@ -60,35 +60,6 @@ class TwoDomainSolve:
         return ti.atomic_add(self.sync[ABORT], 0)
 
     # row-range passes ---------------------------------------------------------------------------------
-    @ti.func
-    def gather(self, lo, hi, e0, warm):
-        """Rows [lo, hi) of the ordered system into CSR from entry e0 (PCGSolver.gather_ordered_system)."""
-        e = e0
-        for q in range(lo, hi):
-            i = self.ps.order[q]
-            self.s.row_start[q] = e
-            self.s.row_mid[q] = e
-            self.s.d[q] = 1.0
-            self.s.b[q] = 0.0
-            self.s.x[q] = 0.0
-            if self.s.f.in_system[i]:
-                self.s.d[q] = self.s.f.diag[i]
-                self.s.b[q] = self.s.f.source[i]
-                if warm:
-                    self.s.x[q] = self.ps.pressure[i]
-                for half in ti.static(range(2)):
-                    for k in range(self.ps.neighbour_count[i]):
-                        c = self.s.f.coeff[i, k]
-                        if c != 0.0:
-                            col = self.ps.order_rank[self.ps.neighbours[i, k]]
-                            if (col < q) == (half == 0):
-                                self.s.col[e] = col
-                                self.s.val[e] = -c
-                                e += 1
-                    if ti.static(half == 0):
-                        self.s.row_mid[q] = e
-            self.s.row_end[q] = e
-
     @ti.func
     def upper_sums(self, lo, hi):
         for q in range(lo, hi):
@@ -229,23 +200,13 @@ class TwoDomainSolve:
         for q in range(lo, hi):
             self.s.x[q] = self.s.x[q] + self.s.deflation.z_row_product(q)
 
-    @ti.func
-    def scatter_all(self):
-        """p of every particle from x (0 outside the system and for ghosts)."""
-        for i in range(self.ps.n):
-            self.ps.pressure[i] = 0.0
-        for q in range(self.ps.num_ordered[None]):
-            i = self.ps.order[q]
-            if self.s.f.in_system[i]:
-                self.ps.pressure[i] = self.s.x[q]
-
     @ti.kernel
     def scatter_solution(self):
         """After ``run`` (when no barrier timed out: otherwise the one-core kernel solves again from the same warm
         start, which a partial scatter would have changed)."""
         ti.loop_config(serialize=True)
         for _ in range(1):
-            self.scatter_all()
+            self.s.scatter_solution()
 
     # the solve -----------------------------------------------------------------------------------------
     @ti.func
@@ -270,6 +231,15 @@ class TwoDomainSolve:
         return aborted
 
     @ti.func
+    def true_residual_sq(self, wa, wb, two, gen) -> float:
+        """|b - A x|^2 = |(P + L) r^|^2 over all rows: each worker's share, then their sum (sync point ``gen``)."""
+        for w in range(wa, wb):
+            q = self.rows(w)
+            self.partial[w, 7] = self.lower_norm(q[0], q[1]) + self.lower_norm(q[2], q[3])
+        self.sync_point(two, gen)
+        return self.combined(7)
+
+    @ti.func
     def combined(self, slot) -> float:
         return self.partial[0, slot] + self.partial[1, slot]
 
@@ -283,8 +253,8 @@ class TwoDomainSolve:
         tol2 = tol * tol
         for w in range(wa, wb):
             q = self.rows(w)
-            self.gather(q[0], q[1], q[0] * mx, warm)
-            self.gather(q[2], q[3], q[2] * mx, warm)
+            self.s.gather_rows(q[0], q[1], q[0] * mx, warm)   # each range from its own first entry
+            self.s.gather_rows(q[2], q[3], q[2] * mx, warm)
             self.upper_sums(q[0], q[1])
             self.upper_sums(q[2], q[3])
             self.factor(q[0], q[1])
@@ -383,12 +353,8 @@ class TwoDomainSolve:
                 hh = self.combined(6)
                 it = k + 1
                 if ratio2 * hh <= tol2 * bb:
-                    for w in range(wa, wb):
-                        q = self.rows(w)
-                        self.partial[w, 7] = self.lower_norm(q[0], q[1]) + self.lower_norm(q[2], q[3])
                     gen += 1
-                    self.sync_point(two, gen)
-                    rr = self.combined(7)
+                    rr = self.true_residual_sq(wa, wb, two, gen)
                     checks += 1
                     if rr <= tol2 * bb:
                         done = 1
@@ -397,12 +363,8 @@ class TwoDomainSolve:
                 beta = rz_new / rz
                 rz = rz_new
             if not done and aborted == 0:
-                for w in range(wa, wb):
-                    q = self.rows(w)
-                    self.partial[w, 7] = self.lower_norm(q[0], q[1]) + self.lower_norm(q[2], q[3])
                 gen += 1
-                self.sync_point(two, gen)
-                rr = self.combined(7)
+                rr = self.true_residual_sq(wa, wb, two, gen)
             if ti.static(deflate):                    # x = x~ + Z E^-1 Z^T (b - A x~)
                 if deflated and aborted == 0:
                     for w in range(wa, wb):
