@@ -73,7 +73,7 @@ class ParticleSystem:
         self.order_count = ti.field(ti.i32, self.num_order_cells)
         self.order_start = ti.field(ti.i32, self.num_order_cells + 1)
         self.order_key = ti.field(ti.i32, n)     # the particle's order cell (row-major, x fastest)
-        self.order_sort_key = ti.field(ti.i32, n)   # the key it is sorted by: the cell, or its two-domain place
+        self.order_sort_key = ti.field(ti.i32, n)   # two domains: the cell's place in that order (the sort key)
         # two-domain order (PCGSolver workers = 2): columns of order cells [0, s) first, then [s + w, nx), then
         # the separator [s, s + w), w = ceil(search radius / l0) columns wide, so that no row of the first
         # domain couples to a row of the second; s balances the two domains' particles
@@ -224,7 +224,6 @@ class ParticleSystem:
             self.order_rank[i] = -1
             if self.type[i] != GHOST:
                 self.order_key[i] = self.order_cell(self.pos[i])
-            self.order_sort_key[i] = self.order_key[i]
         if ti.static(self.two_domains):
             nx = self.order_shape[0]
             w = self.separator_width
@@ -252,9 +251,13 @@ class ParticleSystem:
                     left += self.column_count[s]
                 self.domain_split[0] = best
             for i in range(self.n):
+                key = -1
                 if self.order_key[i] >= 0:
-                    self.order_sort_key[i] = self.two_domain_key(self.order_key[i], self.domain_split[0])
-        self.sort_by_key(self.order_sort_key, self.num_order_cells, self.order_count, self.order_start, self.order)
+                    key = self.two_domain_key(self.order_key[i], self.domain_split[0])
+                self.order_sort_key[i] = key
+            self.sort_by_key(self.order_sort_key, self.num_order_cells, self.order_count, self.order_start, self.order)
+        else:
+            self.sort_by_key(self.order_key, self.num_order_cells, self.order_count, self.order_start, self.order)
         self.num_ordered[None] = self.order_start[self.num_order_cells]
         if ti.static(self.two_domains):   # the rows of domain 0, domain 1 and the separator
             rows = self.num_order_cells // self.order_shape[0]
