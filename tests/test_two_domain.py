@@ -42,9 +42,10 @@ def solve_both(ps, solver):
     out = {}
     for name, kernel in (("two", solver.two_domain.run_two_cores), ("one", solver.two_domain.run_one_core)):
         ps.pressure.from_numpy(p0)
-        it, res, _, aborted = kernel(solver.tolerance, solver.max_iterations, 1)
+        it, res, _, aborted, _, _ = kernel(solver.tolerance, solver.max_iterations, 1)
         solver.two_domain.scatter_solution()
         out[name] = (int(it), float(res), int(aborted), ps.pressure.to_numpy())
+    out["p0"] = p0
     return out
 
 
@@ -52,14 +53,17 @@ def solve_both(ps, solver):
 def test_two_workers_give_the_one_core_bits_and_the_direct_pressure(deflation_block):
     """The order: domains of balanced size (within 10 % of the larger), a thin separator, and no row of domain 0
     with an entry in domain 1 (the workers' independence); then the same iterations and pressure bits from both
-    kernels, a true residual within the tolerance and the direct solver's pressure to 1e-7 of its maximum."""
+    kernels (also with a worker held back, below), a true residual within the tolerance and the direct solver's
+    pressure to 1e-7 of its maximum."""
     from taichi_mps.fluid.ppe import DirectSolver
+    from taichi_mps.fluid.two_domain import TwoDomainSolve
     from taichi_mps.simulation import Simulation
 
     init_taichi("cpu", "f64", 2)
     sim = Simulation(dam_break("mps.pressure_solver.workers=2",
                                f"mps.pressure_solver.deflation_block={deflation_block}"))
     assert sim.solver.workers == 2 and sim.ps.two_domains and sim.solver.deflate == (deflation_block > 0)
+    sim.solver.two_domain = TwoDomainSolve(sim.solver, hooks=True)   # the production kernel with the test hook in
     ps, fluid, solver = assembled(sim)
     out = solve_both(ps, solver)
     _, n0, n1, ns = ps.domain_split.to_numpy()
@@ -78,25 +82,46 @@ def test_two_workers_give_the_one_core_bits_and_the_direct_pressure(deflation_bl
     assert np.array_equal(two[3], one[3])
     if deflation_block:
         assert solver.deflation.ok[None] == 1
+    # A worker that another process holds back (the test hook TwoDomainSolve.hold: worker 1 stops at a phase
+    # boundary). Held before it claims its share of phase 1 (a late start) or of phase 9 (preempted mid-solve):
+    # worker 0 takes the share after the grace and runs solo, and worker 1 rejoins at a later iteration start or
+    # leaves. Held after it claimed its share of phase 9 (preempted inside a share): worker 0 waits for it. Every
+    # case gives the one-core bits with no abort; a take-over is reported whenever worker 1 held back before claiming
+    # (one can also happen unforced: a thread that starts late).
+    p0 = out["p0"]
+    td = solver.two_domain
+    for gen, mode, taken in ((1, 1, 1), (9, 1, 1), (9, 2, 0)):
+        ps.pressure.from_numpy(p0)
+        td.hold = (gen, mode, 1 << 12)
+        it, res, _, aborted, taken_over, _ = td.run_two_cores(solver.tolerance, solver.max_iterations, 1)
+        td.scatter_solution()
+        assert (int(it), float(res), int(aborted)) == (one[0], one[1], 0), (gen, mode)
+        assert taken_over >= taken, (gen, mode)
+        assert np.array_equal(ps.pressure.to_numpy(), one[3]), (gen, mode)
+    td.hold = (0, 0, 0)
     DirectSolver(fluid).solve()
     ref = ps.pressure.to_numpy()
     assert np.abs(two[3] - ref).max() < 1e-7 * np.abs(ref).max()
 
 
 def test_a_timed_out_barrier_falls_back_to_one_core_with_the_same_bits():
-    """With a spin limit of 0 the first worker to reach a barrier gives up at once: the solve reports the abort,
-    the solver solves the same system with the one-core kernel (same bits as a normal solve) and stays on one
-    core."""
+    """Worker 1 holds its claimed share of phase 9 for 2^24 spins (the test hook), worker 0 never takes a share over
+    and the spin limit is 2^12: worker 0 gives up waiting for it. The solve reports the abort, the solver solves the same system with the one-core
+    kernel (same bits as a normal solve) and stays on one core."""
+    from taichi_mps.fluid.two_domain import TwoDomainSolve
     from taichi_mps.simulation import Simulation
 
     init_taichi("cpu", "f64", 2)
     sim = Simulation(dam_break("mps.pressure_solver.workers=2"))
+    sim.solver.two_domain = TwoDomainSolve(sim.solver, hooks=True)
     ps, fluid, solver = assembled(sim, steps=1)
     p0 = ps.pressure.to_numpy()
     it_ref, res_ref = solver.solve()
     p_ref = ps.pressure.to_numpy()
     ps.pressure.from_numpy(p0)
-    solver.two_domain.spin_limit = 0
+    solver.two_domain.spin_limit = 1 << 12
+    solver.two_domain.hold = (9, 2, 1 << 24)
+    solver.two_domain.grace = 1 << 30        # no take-over: worker 1 gets to phase 9 even if it starts late
     choice = solver.kernel_choice
     choice.compiled, choice.parallel = True, True   # past the first measurements: the next solve is a two-worker one
     choice.samples[False] = [1.0] * choice.PROBE

@@ -175,6 +175,7 @@ def worker(cfg: dict) -> dict:
     its = []
     launches.active = reads.active = True
     on = dict(getattr(sim.solver, "solves_on", {True: 0, False: 0}))
+    taken_over = getattr(sim.solver, "solves_taken_over", 0)
     t0 = time.perf_counter()
     for _ in range(n):
         sim.step()
@@ -182,6 +183,7 @@ def worker(cfg: dict) -> dict:
     ti.sync()
     wall = time.perf_counter() - t0
     on = {k: v - on[k] for k, v in getattr(sim.solver, "solves_on", {True: 0, False: 0}).items()}
+    taken_over = getattr(sim.solver, "solves_taken_over", 0) - taken_over
     launches.active = reads.active = False
     profile = None
     if cfg.get("profile"):
@@ -228,6 +230,7 @@ def worker(cfg: dict) -> dict:
             "host_reads_per_step": reads.n / n, "gpu_paths": sim.gpu_paths,
             "launches": per_step, "profile": profile, **amg,
             "ppe_workers": getattr(sim.solver, "workers", 1), "two_core_solves": on[True], "one_core_solves": on[False],
+            "solves_taken_over": taken_over,
             "sim_time_at_end": sim.t, "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
 
 

@@ -204,8 +204,9 @@ class BlockDeflation:
             self.g[b] = self.g[b] + self.w_val[s] * vv
 
     def enable_workers(self):
-        """Allocate the two workers' coarse sums (two_domain.py)."""
-        self.g_worker = ti.field(ti.f64, (2, self.capacity))
+        """Allocate the two workers' coarse sums (two_domain.py), once."""
+        if getattr(self, "g_worker", None) is None:
+            self.g_worker = ti.field(ti.f64, (2, self.capacity))
 
     @ti.func
     def clear_worker(self, w):

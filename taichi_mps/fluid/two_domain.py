@@ -8,47 +8,104 @@ particles. This is MIC(0) of the same matrix in another order (one level of nest
 iterations than the one-domain order at 9k-20k particles, on two cores instead of one.
 
 One kernel runs the whole solve: a parallel loop whose two tasks are the two workers (Taichi's CPU range-for
-gives each task 512 consecutive items, so items 0 and ``WORKER_STRIDE`` land on different tasks), meeting at
-spin barriers (a shared arrival counter, atomic read-modify-writes: sequentially consistent in Taichi's LLVM
-code, so the stores before a barrier are visible after it). Worker 0 owns domain 0 and the separator, worker 1
-domain 1. Each dot product is summed per worker (in row order) and the two sums added in one order, so both
-workers take the same branches and the result is the same on every run, whatever the timing. Per CG iteration:
-the separator's backward sweep (worker 0), barrier, both domains' backward sweeps and forward sweeps, barrier,
-the separator's forward sweep, barrier, the updates, barrier (and one more at a convergence check).
+gives each task 512 consecutive items, so items 0 and ``WORKER_STRIDE`` land on different tasks). The solve is a
+sequence of phases numbered ``gen``; each has two shares, worker 0's rows (domain 0 and the separator) and worker
+1's (domain 1), and a serial step (the deflation's coarse solves) is share 0 with nothing in share 1. Per CG
+iteration: the separator's backward sweep; both domains' backward sweeps and forward sweeps; the separator's
+forward sweep; the updates (and one more phase at a convergence check). Each dot product is summed per share (in
+row order) and the two sums added in one order, so the result is the same on every run, whatever the timing and
+whoever did which share, and the same compiled body runs both shares in turn on one core.
 
-A barrier waits by spinning. A worker that waits more than ``SPIN_LIMIT`` spins (seconds: the other task never
-started, or was descheduled that long) raises a shared abort flag; both leave, and the solver runs the one-core
-kernel on the same system instead (``PCGSolver.solve``). The two-worker kernel leaves the pressure field alone
-(``scatter_solution`` copies the solution after it), so that fallback starts from the same warm start.
+The shares are claimed, not owned (atomic max of ``gen`` on a per-share counter, sequentially consistent in
+Taichi's LLVM code, as are the arrival counter and the other flags, so the stores before them are visible after):
+
+* a worker claims its own share of the next phase as soon as it leaves a sync point, does it, and then takes the
+  other worker's share too if that one is still unclaimed after ``GRACE_US`` (the other thread has not started,
+  or another process holds its core). It then runs solo, and the other, finding its share taken, is *off*;
+* an off worker waits for a solo worker's iteration start, where the solo one publishes the loop's state (k,
+  beta, r^.z, the check ratio) and leaves ``WINDOW_US`` for the off one to claim its share of that phase; it then
+  runs on from there as if it had never left. It leaves the solve if no phase ends for ``PATIENCE_US`` (plus
+  ``PATIENCE_US_PER_ROW`` per row): the solo worker is then not running beside it, and spinning would take its
+  core. Without this, a worker waited for the other at every sync point: when Taichi's two threads started on one
+  core, or another process held one, each wait lasted a scheduler time slice;
+* a sync point waits until both shares of the phase are done (an arrival counter). A worker that waits more than
+  ``SPIN_LIMIT`` spins (seconds: the other was descheduled inside a share that long) raises a shared abort flag;
+  both leave, and the solver runs the one-core kernel on the same system instead (``PCGSolver.solve``). The
+  two-worker kernel leaves the pressure field alone (``scatter_solution`` copies the solution after it), so that
+  fallback starts from the same warm start.
+
+Times are converted to spins once (``spins_per_us``: an atomic read-modify-write per spin took ~1 ns on one 2-core
+VM and ~35 ns on another).
 
 Fields written inside the parallel loop are written as ``a[q] = a[q] + v``, never ``a[q] += v``: Taichi turns an
 augmented assignment to a global field inside a parallel loop into an atomic add.
 """
+import time
+
+import numpy as np
 import taichi as ti
 
 WORKER_STRIDE = 1024
 SPIN_LIMIT = 1 << 27
-ARRIVALS, ABORT, LIMIT = 16, 48, 32   # slots of sync, on separate cache lines
+GRACE_US = 20.0      # how long a worker waits for the other to claim its share before taking it over
+WINDOW_US = 5.0      # how long a worker running solo leaves the other to rejoin at the start of an iteration
+PATIENCE_US, PATIENCE_US_PER_ROW = 100.0, 0.02   # how long an off worker waits for a phase to end before it leaves
+# slots of sync, on separate cache lines: LIMIT + 1 and + 2 hold the grace and the window in spins, VERSION + 1..
+# the state published for a rejoining worker (ints; the floats are in snap)
+ARRIVALS, LIMIT, ABORT, CLAIMED, STOLEN, FINISHED, VERSION = 16, 32, 48, 64, 96, 112, 128
+OFF, SOLO, JOINS = 0, 1, 2   # slots of a worker's row of state
 
 
 @ti.data_oriented
 class TwoDomainSolve:
     """The two-worker kernel of a ``PCGSolver`` (its serial CSR fields, MIC(0) in Eisenstat's form, deflated or not)."""
 
-    def __init__(self, solver, spin_limit: int = SPIN_LIMIT):   # spin_limit: a test lowers it to force an abort
+    def __init__(self, solver, spin_limit: int = SPIN_LIMIT, hooks: bool = False):
+        """spin_limit: a test lowers it to force an abort. hooks: compile the test hook ``hold`` in (worker 1 holds
+        back at the start of phase hold[0]: before claiming its share, until worker 0 takes it, when hold[1] = 1;
+        after claiming it, for hold[2] spins, when hold[1] = 2); off, it costs nothing."""
         self.s = solver
         self.ps = solver.ps
         self.spin_limit = int(spin_limit)
-        self.sync = ti.field(ti.i32, 64)
+        self.hooks = bool(hooks)
+        self.hold = (0, 0, 0)
+        self.sync = ti.field(ti.i32, 144)
+        self.snap = ti.field(float, 16)
+        self.state = ti.field(ti.i32, (2, 32))   # per worker: OFF, SOLO, JOINS; a worker's row is 128 bytes
+        self.turns = ti.field(ti.i32, (2, 2))    # worker w's shares in its turns: (w, 1 - w)
+        self.turns.from_numpy(np.array([[0, 1], [1, 0]], dtype=np.int32))
+        per_us = self.spins_per_us()
+        self.grace, self.window = max(1, int(GRACE_US * per_us)), max(1, int(WINDOW_US * per_us))
+        self.patience = max(1, int(max(PATIENCE_US, PATIENCE_US_PER_ROW * solver.x.shape[0]) * per_us))
         self.partial = ti.field(float, (2, 16))   # per-worker sums; a worker's row is 128 bytes
         if solver.deflate:
             solver.deflation.enable_workers()
 
     # synchronisation -------------------------------------------------------------------------------
+    @ti.kernel
+    def _spin(self, n: ti.i32) -> ti.i32:
+        """n spins of the waits' loop (an atomic read of a slot that stays 0)."""
+        k = 0
+        for _ in range(1):
+            while k < n and ti.atomic_add(self.sync[ABORT + 8], 0) == 0:
+                k += 1
+        return k
+
+    def spins_per_us(self) -> float:
+        """Spins of a wait per microsecond on this machine (measured: ~1000 on one 2-core VM, ~30 on another), so
+        that the grace and the window are times."""
+        self._spin(1)
+        best = float("inf")
+        n = 1 << 14
+        for _ in range(3):
+            t0 = time.perf_counter()
+            self._spin(n)
+            best = min(best, time.perf_counter() - t0)
+        return n / max(best * 1e6, 1e-3)
+
     @ti.func
-    def barrier(self, gen) -> ti.i32:
-        """Wait until both workers have arrived ``gen`` times; returns the abort flag."""
-        ti.atomic_add(self.sync[ARRIVALS], 1)
+    def wait(self, gen) -> ti.i32:
+        """Wait until both shares of every phase up to ``gen`` are done; returns the abort flag."""
         spins = 0
         while ti.atomic_add(self.sync[ARRIVALS], 0) < 2 * gen:
             spins += 1
@@ -58,6 +115,107 @@ class TwoDomainSolve:
                 if ti.atomic_add(self.sync[ABORT], 0) != 0:
                     break
         return ti.atomic_add(self.sync[ABORT], 0)
+
+    @ti.func
+    def claim(self, w, gen) -> ti.i32:
+        """Take share w of phase ``gen``: 1 unless the other worker took it first."""
+        return ti.atomic_max(self.sync[CLAIMED + 16 * w], gen) < gen
+
+    @ti.func
+    def take_own(self, me, two, gen):
+        """Claim this worker's share of the next phase ``gen`` (at the start and right after each sync point).
+        Failing means the other worker took it, having found this one absent: this one is off until it rejoins."""
+        if two:
+            if self.state[me, OFF] == 0:
+                if ti.static(self.hooks):
+                    if me == 1 and gen == self.sync[LIMIT + 4] and self.sync[LIMIT + 5] == 1:   # hold: before
+                        spins = 0
+                        while ti.atomic_add(self.sync[CLAIMED + 16], 0) < gen and spins < self.sync[LIMIT]:
+                            spins += 1
+                if not self.claim(me, gen):
+                    self.state[me, OFF] = 1
+                elif ti.static(self.hooks):
+                    if me == 1 and gen == self.sync[LIMIT + 4] and self.sync[LIMIT + 5] == 2:   # hold: after
+                        spins = 0
+                        while spins < self.sync[LIMIT + 6] and ti.atomic_add(self.sync[ABORT], 0) == 0:
+                            spins += 1
+
+    @ti.func
+    def share(self, j, me, two, gen, entry) -> ti.i32:
+        """Which share of phase ``gen`` this worker does in its turn j (0: its own, 1: the other's), -1 for none.
+        One core: both in turn. Two workers: its own, claimed at the last sync point; then the other's if the other
+        worker has not claimed it within the grace (it is descheduled, or off): this worker then runs solo, leaving
+        the other a short window to rejoin at the start of each iteration (``entry``: phase 1 of an iteration)."""
+        w = -1
+        if two == 0:
+            w = self.turns[0, j]
+        elif self.state[me, OFF] == 0:
+            if j == 0:
+                w = self.turns[me, 0]
+            else:
+                other = self.turns[me, 1]
+                limit = self.sync[LIMIT + 1]
+                if self.state[me, SOLO]:
+                    limit = 0
+                    if entry:
+                        limit = self.sync[LIMIT + 2]
+                spins = 0
+                while spins < limit and ti.atomic_add(self.sync[CLAIMED + 16 * other], 0) < gen:
+                    spins += 1
+                if self.claim(other, gen):
+                    w = other
+                    if self.state[me, SOLO] == 0:
+                        self.state[me, SOLO] = 1
+                        ti.atomic_add(self.sync[STOLEN], 1)
+                elif self.state[me, SOLO]:        # the other worker claimed it: it rejoined
+                    self.state[me, SOLO] = 0
+        return w
+
+    @ti.func
+    def publish(self, k, gen, checks, deflated, beta, rz, ratio2, bb):
+        """A solo worker, at the start of iteration k (whose first phase is ``gen``): the state a worker that is off
+        needs to rejoin there. The version is stored last (a sequentially consistent atomic)."""
+        self.sync[VERSION + 1] = k
+        self.sync[VERSION + 2] = checks
+        self.sync[VERSION + 3] = deflated
+        self.snap[0] = beta
+        self.snap[1] = rz
+        self.snap[2] = ratio2
+        self.snap[3] = bb
+        ti.atomic_max(self.sync[VERSION], gen)
+
+    @ti.func
+    def rejoin(self, me):
+        """An off worker waits for a published iteration start and claims its share of that phase; it stays off if
+        the solo worker took that share first (it tries the next one), if the solve ends without it, or if no phase
+        ends for ``LIMIT + 3`` spins: the solo worker is then not running beside it (the two threads share a core,
+        or another process holds the other one), and spinning on would only take time from it. Returns the phase
+        it rejoined at (0: none)."""
+        tried = 0
+        at = 0
+        seen = ti.atomic_add(self.sync[ARRIVALS], 0)
+        idle = 0
+        while at == 0 and idle < self.sync[LIMIT + 3] and ti.atomic_add(self.sync[FINISHED], 0) == 0:
+            v = ti.atomic_add(self.sync[VERSION], 0)
+            if v > tried:
+                tried = v
+                if self.claim(me, v):
+                    at = v
+            arrivals = ti.atomic_add(self.sync[ARRIVALS], 0)
+            idle += 1
+            if arrivals != seen:
+                seen = arrivals
+                idle = 0
+        if at:
+            self.state[me, OFF] = 0
+            self.state[me, JOINS] = self.state[me, JOINS] + 1
+        return at
+
+    @ti.func
+    def done(self, two):
+        """A share of the current phase is done."""
+        if two:
+            ti.atomic_add(self.sync[ARRIVALS], 1)
 
     # row-range passes ---------------------------------------------------------------------------------
     @ti.func
@@ -220,23 +378,36 @@ class TwoDomainSolve:
         return out
 
     @ti.func
-    def sync_point(self, two, gen) -> ti.i32:
-        """A barrier when two workers run (returns the abort flag); else a sequentially consistent atomic that does
-        nothing but keep the compiler from carrying a stored sum past it, as a barrier does."""
+    def sync_point(self, me, two, gen) -> ti.i32:
+        """The end of phase ``gen``. Two workers: wait for both of its shares, then claim this worker's share of the
+        next phase (a worker that is off does neither); returns the abort flag. One core: a sequentially consistent
+        atomic that does nothing but keep the compiler from carrying a stored sum past it, as a wait does."""
         aborted = 0
         if two:
-            aborted = self.barrier(gen)
+            if self.state[me, OFF] == 0:
+                aborted = self.wait(gen)
+                self.take_own(me, two, gen + 1)
         else:
             ti.atomic_add(self.sync[ARRIVALS], 0)
         return aborted
 
     @ti.func
-    def true_residual_sq(self, wa, wb, two, gen) -> float:
-        """|b - A x|^2 = |(P + L) r^|^2 over all rows: each worker's share, then their sum (sync point ``gen``)."""
-        for w in range(wa, wb):
-            q = self.rows(w)
-            self.partial[w, 7] = self.lower_norm(q[0], q[1]) + self.lower_norm(q[2], q[3])
-        self.sync_point(two, gen)
+    def is_off(self, me, two) -> ti.i32:
+        out = 0
+        if two:
+            out = self.state[me, OFF]
+        return out
+
+    @ti.func
+    def true_residual_sq(self, me, two, gen) -> float:
+        """|b - A x|^2 = |(P + L) r^|^2 over all rows: each worker's share, then their sum (phase ``gen``)."""
+        for j in range(2):
+            w = self.share(j, me, two, gen, 0)
+            if w >= 0:
+                q = self.rows(w)
+                self.partial[w, 7] = self.lower_norm(q[0], q[1]) + self.lower_norm(q[2], q[3])
+                self.done(two)
+        self.sync_point(me, two, gen)
         return self.combined(7)
 
     @ti.func
@@ -244,117 +415,186 @@ class TwoDomainSolve:
         return self.partial[0, slot] + self.partial[1, slot]
 
     @ti.func
-    def solve(self, wa, wb, two, tol, max_it, warm):
-        """The PCG solve for workers [wa, wb): one of them when two workers run (``two``; a barrier where they
-        meet), both in turn when one does. Every sum is per worker, then worker 0's + worker 1's."""
+    def solve(self, me, two, tol, max_it, warm):
+        """The PCG solve as worker ``me`` when two workers run (``two``), or as both in turn on one core. The solve
+        is a sequence of phases numbered ``gen``, each of two shares (worker 0's and worker 1's rows; a serial step
+        is share 0, with nothing in share 1) and ending at a sync point. Every sum is per share, then share 0's +
+        share 1's, whoever did them: the same bits on one core, on two, or when one worker took over the other's
+        shares."""
         deflate = ti.static(self.s.deflate)
         mx = self.ps.max_neighbours
-        gen = 0
+        gen = 1
         tol2 = tol * tol
-        for w in range(wa, wb):
-            q = self.rows(w)
-            self.s.gather_rows(q[0], q[1], q[0] * mx, warm)   # each range from its own first entry
-            self.s.gather_rows(q[2], q[3], q[2] * mx, warm)
-            self.upper_sums(q[0], q[1])
-            self.upper_sums(q[2], q[3])
-            self.factor(q[0], q[1])
+        self.take_own(me, two, gen)
+        for j in range(2):
+            w = self.share(j, me, two, gen, 0)
+            if w >= 0:
+                q = self.rows(w)
+                self.s.gather_rows(q[0], q[1], q[0] * mx, warm)   # each range from its own first entry
+                self.s.gather_rows(q[2], q[3], q[2] * mx, warm)
+                self.upper_sums(q[0], q[1])
+                self.upper_sums(q[2], q[3])
+                self.factor(q[0], q[1])
+                self.done(two)
+        aborted = self.sync_point(me, two, gen)     # every row gathered, the domains factored
         gen += 1
-        aborted = self.sync_point(two, gen)     # every row gathered, the domains factored
-        for w in range(wa, wb):
-            q = self.rows(w)
-            self.factor(q[2], q[3])
-            start = self.residual(q[0], q[1]) + self.residual(q[2], q[3])
-            self.partial[w, 0] = start[0]
-            self.partial[w, 1] = start[1]
-        gen += 1
-        aborted = aborted | self.sync_point(two, gen)
+        for j in range(2):
+            w = self.share(j, me, two, gen, 0)
+            if w >= 0:
+                q = self.rows(w)
+                self.factor(q[2], q[3])
+                start = self.residual(q[0], q[1]) + self.residual(q[2], q[3])
+                self.partial[w, 0] = start[0]
+                self.partial[w, 1] = start[1]
+                self.done(two)
+        aborted = aborted | self.sync_point(me, two, gen)
         bb = self.combined(0)
         rr = self.combined(1)
         it = 0
         checks = 0
         done = 0
         deflated = 0
-        if rr > tol2 * bb and bb > 0.0 and aborted == 0:
-            if ti.static(deflate):                    # DEF1: r~ = P r = r - W E^-1 Z^T r (worker 0 sets up)
-                if wa == 0:
-                    m = self.ps.num_ordered[None]
-                    self.sync[ABORT + 4] = self.s.deflation.setup(self.s, m)
-                    if self.sync[ABORT + 4]:
-                        self.s.deflation.solve_restricted(self.s.r, m)
+        if (rr > tol2 * bb and bb > 0.0 and aborted == 0) or self.is_off(me, two):   # off: to rejoin below
+            if ti.static(deflate):                    # DEF1: r~ = P r = r - W E^-1 Z^T r (a serial step)
                 gen += 1
-                aborted = aborted | self.sync_point(two, gen)
+                for j in range(2):
+                    w = self.share(j, me, two, gen, 0)
+                    if w == 0:
+                        m = self.ps.num_ordered[None]
+                        self.sync[ABORT + 4] = self.s.deflation.setup(self.s, m)
+                        if self.sync[ABORT + 4]:
+                            self.s.deflation.solve_restricted(self.s.r, m)
+                    if w >= 0:
+                        self.done(two)
+                aborted = aborted | self.sync_point(me, two, gen)
                 deflated = self.sync[ABORT + 4]
                 if deflated:
-                    for w in range(wa, wb):
-                        q = self.rows(w)
-                        self.partial[w, 1] = self.deflate_rows(q[0], q[1]) + self.deflate_rows(q[2], q[3])
                     gen += 1
-                    aborted = aborted | self.sync_point(two, gen)
+                    for j in range(2):
+                        w = self.share(j, me, two, gen, 0)
+                        if w >= 0:
+                            q = self.rows(w)
+                            self.partial[w, 1] = self.deflate_rows(q[0], q[1]) + self.deflate_rows(q[2], q[3])
+                            self.done(two)
+                    aborted = aborted | self.sync_point(me, two, gen)
                     rr = self.combined(1)
-            for w in range(wa, wb):
-                q = self.rows(w)
-                self.forward(q[0], q[1])
             gen += 1
-            aborted = aborted | self.sync_point(two, gen)
-            for w in range(wa, wb):
-                q = self.rows(w)
-                self.forward(q[2], q[3])
-                sums = self.split_start(q[0], q[1]) + self.split_start(q[2], q[3])
-                self.partial[w, 2] = sums[0]
-                self.partial[w, 3] = sums[1]
+            for j in range(2):
+                w = self.share(j, me, two, gen, 0)
+                if w >= 0:
+                    q = self.rows(w)
+                    self.forward(q[0], q[1])
+                    self.done(two)
+            aborted = aborted | self.sync_point(me, two, gen)
             gen += 1
-            aborted = aborted | self.sync_point(two, gen)
+            for j in range(2):
+                w = self.share(j, me, two, gen, 0)
+                if w >= 0:
+                    q = self.rows(w)
+                    self.forward(q[2], q[3])
+                    sums = self.split_start(q[0], q[1]) + self.split_start(q[2], q[3])
+                    self.partial[w, 2] = sums[0]
+                    self.partial[w, 3] = sums[1]
+                    self.done(two)
+            aborted = aborted | self.sync_point(me, two, gen)
             rz = self.combined(2)
             hh = self.combined(3)
             ratio2 = rr / hh
             beta = 0.0
-            for k in range(max_it):
-                for w in range(wa, wb):
-                    q = self.rows(w)
-                    if ti.static(deflate):
-                        if deflated:
-                            self.s.deflation.clear_worker(w)
-                    self.backward_direction(w, q[2], q[3], beta, deflated)
+            k = 0
+            while True:
+                if self.is_off(me, two):             # rejoin at a solo worker's iteration start, with its state
+                    at = self.rejoin(me)
+                    if at == 0:
+                        break
+                    gen = at - 1
+                    k = self.sync[VERSION + 1]
+                    checks = self.sync[VERSION + 2]
+                    deflated = self.sync[VERSION + 3]
+                    beta = self.snap[0]
+                    rz = self.snap[1]
+                    ratio2 = self.snap[2]
+                    bb = self.snap[3]
+                    it = k
+                elif two:
+                    if self.state[me, SOLO]:
+                        self.publish(k, gen + 1, checks, deflated, beta, rz, ratio2, bb)
+                if k >= max_it or aborted:
+                    break
                 gen += 1
-                aborted = aborted | self.sync_point(two, gen)
+                for j in range(2):
+                    w = self.share(j, me, two, gen, 1)
+                    if w >= 0:
+                        q = self.rows(w)
+                        if ti.static(deflate):
+                            if deflated:
+                                self.s.deflation.clear_worker(w)
+                        self.backward_direction(w, q[2], q[3], beta, deflated)
+                        self.done(two)
+                aborted = aborted | self.sync_point(me, two, gen)
                 if aborted:
                     break
-                for w in range(wa, wb):
-                    q = self.rows(w)
-                    self.backward_direction(w, q[0], q[1], beta, deflated)
-                if ti.static(deflate):                # y = E^-1 (g_0 + g_1) (worker 0)
+                gen += 1
+                for j in range(2):
+                    w = self.share(j, me, two, gen, 0)
+                    if w >= 0:
+                        q = self.rows(w)
+                        self.backward_direction(w, q[0], q[1], beta, deflated)
+                        coarse = 0                    # deflated: y between the sweeps, in phases of its own
+                        if ti.static(deflate):
+                            coarse = deflated
+                        if coarse == 0:
+                            self.partial[w, 4] = self.forward_product(q[0], q[1], deflated)
+                        self.done(two)
+                if ti.static(deflate):                # y = E^-1 (g_0 + g_1) (a serial step)
                     if deflated:
+                        self.sync_point(me, two, gen)
                         gen += 1
-                        self.sync_point(two, gen)
-                        if wa == 0:
-                            self.s.deflation.combine_workers()
-                            self.s.deflation.solve_coarse()
+                        for j in range(2):
+                            w = self.share(j, me, two, gen, 0)
+                            if w == 0:
+                                self.s.deflation.combine_workers()
+                                self.s.deflation.solve_coarse()
+                            if w >= 0:
+                                self.done(two)
+                        self.sync_point(me, two, gen)
                         gen += 1
-                        self.sync_point(two, gen)
-                for w in range(wa, wb):
-                    q = self.rows(w)
-                    self.partial[w, 4] = self.forward_product(q[0], q[1], deflated)
+                        for j in range(2):
+                            w = self.share(j, me, two, gen, 0)
+                            if w >= 0:
+                                q = self.rows(w)
+                                self.partial[w, 4] = self.forward_product(q[0], q[1], deflated)
+                                self.done(two)
+                self.sync_point(me, two, gen)
                 gen += 1
-                self.sync_point(two, gen)
-                for w in range(wa, wb):
-                    q = self.rows(w)
-                    self.partial[w, 4] = self.partial[w, 4] + self.forward_product(q[2], q[3], deflated)
-                gen += 1
-                self.sync_point(two, gen)
+                for j in range(2):
+                    w = self.share(j, me, two, gen, 0)
+                    if w >= 0:
+                        q = self.rows(w)
+                        self.partial[w, 4] = self.partial[w, 4] + self.forward_product(q[2], q[3], deflated)
+                        self.done(two)
+                self.sync_point(me, two, gen)
                 alpha = rz / self.combined(4)
-                for w in range(wa, wb):
-                    q = self.rows(w)
-                    sums2 = self.update(q[0], q[1], alpha) + self.update(q[2], q[3], alpha)
-                    self.partial[w, 5] = sums2[0]
-                    self.partial[w, 6] = sums2[1]
                 gen += 1
-                self.sync_point(two, gen)
+                for j in range(2):
+                    w = self.share(j, me, two, gen, 0)
+                    if w >= 0:
+                        q = self.rows(w)
+                        sums2 = self.update(q[0], q[1], alpha) + self.update(q[2], q[3], alpha)
+                        self.partial[w, 5] = sums2[0]
+                        self.partial[w, 6] = sums2[1]
+                        self.done(two)
+                self.sync_point(me, two, gen)
+                if self.is_off(me, two):
+                    continue
                 rz_new = self.combined(5)
                 hh = self.combined(6)
                 it = k + 1
                 if ratio2 * hh <= tol2 * bb:
                     gen += 1
-                    rr = self.true_residual_sq(wa, wb, two, gen)
+                    rr = self.true_residual_sq(me, two, gen)
+                    if self.is_off(me, two):
+                        continue
                     checks += 1
                     if rr <= tol2 * bb:
                         done = 1
@@ -362,26 +602,40 @@ class TwoDomainSolve:
                     ratio2 = rr / hh
                 beta = rz_new / rz
                 rz = rz_new
+                k += 1
             if not done and aborted == 0:
                 gen += 1
-                rr = self.true_residual_sq(wa, wb, two, gen)
+                rr = self.true_residual_sq(me, two, gen)
             if ti.static(deflate):                    # x = x~ + Z E^-1 Z^T (b - A x~)
                 if deflated and aborted == 0:
-                    for w in range(wa, wb):
-                        q = self.rows(w)
-                        self.residual_into_ap(q[0], q[1])
-                        self.residual_into_ap(q[2], q[3])
                     gen += 1
-                    self.sync_point(two, gen)
-                    if wa == 0:
-                        self.s.deflation.solve_restricted(self.s.Ap, self.ps.num_ordered[None])
+                    for j in range(2):
+                        w = self.share(j, me, two, gen, 0)
+                        if w >= 0:
+                            q = self.rows(w)
+                            self.residual_into_ap(q[0], q[1])
+                            self.residual_into_ap(q[2], q[3])
+                            self.done(two)
+                    self.sync_point(me, two, gen)
                     gen += 1
-                    self.sync_point(two, gen)
-                    for w in range(wa, wb):
-                        q = self.rows(w)
-                        self.recover(q[0], q[1])
-                        self.recover(q[2], q[3])
-        if wa == 0:
+                    for j in range(2):
+                        w = self.share(j, me, two, gen, 0)
+                        if w == 0:
+                            self.s.deflation.solve_restricted(self.s.Ap, self.ps.num_ordered[None])
+                        if w >= 0:
+                            self.done(two)
+                    self.sync_point(me, two, gen)
+                    gen += 1
+                    for j in range(2):
+                        w = self.share(j, me, two, gen, 0)
+                        if w >= 0:
+                            q = self.rows(w)
+                            self.recover(q[0], q[1])
+                            self.recover(q[2], q[3])
+        if two:
+            if self.state[me, OFF] == 0:
+                ti.atomic_max(self.sync[FINISHED], 1)
+        if self.is_off(me, two) == 0:                # both workers hold the same values: the same bits
             res = 0.0
             if bb > 0.0:
                 res = ti.sqrt(rr / bb)
@@ -390,36 +644,50 @@ class TwoDomainSolve:
             self.s.scalars[2] = ti.cast(checks, float)
 
     @ti.kernel
-    def _run(self, tol: float, max_it: ti.i32, warm: ti.i32, two: ti.i32, spin_limit: ti.i32) -> ti.types.vector(4, float):
+    def _run(self, tol: float, max_it: ti.i32, warm: ti.i32, two: ti.i32, spin_limit: ti.i32,
+             grace: ti.i32, window: ti.i32, patience: ti.i32, hold: ti.types.vector(3, ti.i32)) -> ti.types.vector(6, float):
         """The whole solve, on two workers (``two`` = 1) or on one (0: worker 0 does both shares in turn); returns
-        [iterations, residual, true-residual checks, aborted]. One compiled body with one call of ``solve`` serves
-        both, so both do the same operations in the same order: the same bits (two kernels compiled from the same
-        functions did not always: fast-math lets LLVM vectorise a reduction in one and not the other). The pressure
-        is left alone: ``scatter_solution`` copies x after a solve that did not abort."""
+        [iterations, residual, true-residual checks, aborted, 1 if a worker took over the other's shares]. One
+        compiled body with one call of ``solve`` serves both, so both do the same operations in the same order: the
+        same bits (two kernels compiled from the same functions did not always: fast-math lets LLVM vectorise a
+        reduction in one and not the other). The pressure is left alone: ``scatter_solution`` copies x after a
+        solve that did not abort."""
         self.sync[ARRIVALS] = 0
         self.sync[ABORT] = 0
         self.sync[LIMIT] = spin_limit
+        self.sync[LIMIT + 1] = grace
+        self.sync[LIMIT + 2] = window
+        self.sync[LIMIT + 3] = patience
+        self.sync[LIMIT + 4] = hold[0]
+        self.sync[LIMIT + 5] = hold[1]
+        self.sync[LIMIT + 6] = hold[2]
+        self.sync[FINISHED] = 0
+        self.sync[VERSION] = 0
+        self.sync[CLAIMED] = 0
+        self.sync[CLAIMED + 16] = 0
+        self.sync[STOLEN] = 0
+        for w in ti.static(range(2)):
+            self.state[w, OFF] = 0
+            self.state[w, SOLO] = 0
+            self.state[w, JOINS] = 0
         for item in range(2 * WORKER_STRIDE):
             if item % WORKER_STRIDE == 0:
-                w = item // WORKER_STRIDE
-                wa = w
-                wb = w + 1
-                if two == 0:
-                    wa = 0
-                    wb = 2
-                if two != 0 or w == 0:
-                    self.solve(wa, wb, two, tol, max_it, warm)
+                me = item // WORKER_STRIDE
+                if two != 0 or me == 0:
+                    self.solve(me, two, tol, max_it, warm)
         return ti.Vector([self.s.scalars[0], self.s.scalars[1], self.s.scalars[2],
-                          ti.cast(self.sync[ABORT], float)])
+                          ti.cast(self.sync[ABORT], float), ti.cast(self.sync[STOLEN], float),
+                          ti.cast(self.state[0, JOINS] + self.state[1, JOINS], float)])
 
     def run(self, tol: float, max_it: int, warm: int, two: int):
-        return self._run(tol, max_it, warm, two, self.spin_limit)
+        return self._run(tol, max_it, warm, two, self.spin_limit, self.grace, self.window, self.patience,
+                         ti.Vector(self.hold))
 
     def run_one_core(self, tol: float, max_it: int, warm: int):
-        return self._run(tol, max_it, warm, 0, self.spin_limit)
+        return self.run(tol, max_it, warm, 0)
 
     def run_two_cores(self, tol: float, max_it: int, warm: int):
-        return self._run(tol, max_it, warm, 1, self.spin_limit)
+        return self.run(tol, max_it, warm, 1)
 
 class KernelChoice:
     """Which kernel runs the next solve, two workers or one: both give the same bits, so the choice is about speed
