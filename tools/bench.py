@@ -19,7 +19,9 @@ Every row also gives kernel launches per step (by kernel in the JSON; Python fie
 ``field[None]``, ``field[i]`` and ``to_numpy`` from Python, each a device sync on a GPU), ``init_s`` (building the Simulation) and
 ``first_step_s`` (the first step: compiling or loading every kernel) apart from the stepping, and ``2-core``: the
 share of the timed steps' pressure solves that ran on two workers (``mps.pressure_solver.workers`` 2: the solver
-moves a solve to one core when no core is free or one core measures faster; '-': a one-domain solve).
+moves a solve to one core when no core is free or one core measures faster; '-': a one-domain solve), with
+``solves_taken_over`` in the JSON: how many times in those solves one worker took over the other's shares (the
+other had not started, or was descheduled).
 
 Each configuration runs in its own process (clean peak memory, no JIT cache effects between runs):
 the dam break of cases/dam_break.yaml with the particle spacing chosen for the requested total number
