@@ -50,8 +50,8 @@ SPIN_LIMIT = 1 << 27
 GRACE_US = 20.0      # how long a worker waits for the other to claim its share before taking it over
 WINDOW_US = 5.0      # how long a worker running solo leaves the other to rejoin at the start of an iteration
 PATIENCE_US, PATIENCE_US_PER_ROW = 100.0, 0.02   # how long an off worker waits for a phase to end before it leaves
-# slots of sync, on separate cache lines: LIMIT + 1 and + 2 hold the grace and the window in spins, VERSION + 1..
-# the state published for a rejoining worker (ints; the floats are in snap)
+# slots of sync, on separate cache lines: LIMIT + 1, 2, 3 hold the grace, the window and the patience in spins,
+# LIMIT + 4..6 the test hook; VERSION + 1..3 the state published for a rejoining worker (ints; the floats: snap)
 ARRIVALS, LIMIT, ABORT, CLAIMED, STOLEN, FINISHED, VERSION = 16, 32, 48, 64, 96, 112, 128
 OFF, SOLO, JOINS = 0, 1, 2   # slots of a worker's row of state
 
@@ -72,7 +72,9 @@ class TwoDomainSolve:
         self.sync = ti.field(ti.i32, 144)
         self.snap = ti.field(float, 16)
         self.state = ti.field(ti.i32, (2, 32))   # per worker: OFF, SOLO, JOINS; a worker's row is 128 bytes
-        self.turns = ti.field(ti.i32, (2, 2))    # worker w's shares in its turns: (w, 1 - w)
+        self.turns = ti.field(ti.i32, (2, 2))    # worker w's shares in its turns: (w, 1 - w), read from memory: with
+        #                                          the share index computed (w = j on one core), LLVM specialised the
+        #                                          one-core path, and its bits differed from the two-core path's
         self.turns.from_numpy(np.array([[0, 1], [1, 0]], dtype=np.int32))
         per_us = self.spins_per_us()
         self.grace, self.window = max(1, int(GRACE_US * per_us)), max(1, int(WINDOW_US * per_us))
