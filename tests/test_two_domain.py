@@ -42,7 +42,7 @@ def solve_both(ps, solver):
     out = {}
     for name, kernel in (("two", solver.two_domain.run_two_cores), ("one", solver.two_domain.run_one_core)):
         ps.pressure.from_numpy(p0)
-        it, res, _, aborted, _, _ = kernel(solver.tolerance, solver.max_iterations, 1)
+        it, res, _, aborted, _ = kernel(solver.tolerance, solver.max_iterations, 1)
         solver.two_domain.scatter_solution()
         out[name] = (int(it), float(res), int(aborted), ps.pressure.to_numpy())
     out["p0"] = p0
@@ -93,10 +93,10 @@ def test_two_workers_give_the_one_core_bits_and_the_direct_pressure(deflation_bl
     for gen, mode, taken in ((1, 1, 1), (9, 1, 1), (9, 2, 0)):
         ps.pressure.from_numpy(p0)
         td.hold = (gen, mode, 1 << 12)
-        it, res, _, aborted, taken_over, _ = td.run_two_cores(solver.tolerance, solver.max_iterations, 1)
+        it, res, _, aborted, take_overs = td.run_two_cores(solver.tolerance, solver.max_iterations, 1)
         td.scatter_solution()
         assert (int(it), float(res), int(aborted)) == (one[0], one[1], 0), (gen, mode)
-        assert taken_over >= taken, (gen, mode)
+        assert take_overs >= taken, (gen, mode)
         assert np.array_equal(ps.pressure.to_numpy(), one[3]), (gen, mode)
     td.hold = (0, 0, 0)
     DirectSolver(fluid).solve()

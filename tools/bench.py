@@ -20,7 +20,7 @@ Every row also gives kernel launches per step (by kernel in the JSON; Python fie
 ``first_step_s`` (the first step: compiling or loading every kernel) apart from the stepping, and ``2-core``: the
 share of the timed steps' pressure solves that ran on two workers (``mps.pressure_solver.workers`` 2: the solver
 moves a solve to one core when no core is free or one core measures faster; '-': a one-domain solve), with
-``solves_taken_over`` in the JSON: how many times in those solves one worker took over the other's shares (the
+``take_overs`` in the JSON: how many times in those solves one worker took over the other's shares (the
 other had not started, or was descheduled).
 
 Each configuration runs in its own process (clean peak memory, no JIT cache effects between runs):
@@ -177,7 +177,7 @@ def worker(cfg: dict) -> dict:
     its = []
     launches.active = reads.active = True
     on = dict(getattr(sim.solver, "solves_on", {True: 0, False: 0}))
-    taken_over = getattr(sim.solver, "solves_taken_over", 0)
+    take_overs = getattr(sim.solver, "take_overs", 0)
     t0 = time.perf_counter()
     for _ in range(n):
         sim.step()
@@ -185,7 +185,7 @@ def worker(cfg: dict) -> dict:
     ti.sync()
     wall = time.perf_counter() - t0
     on = {k: v - on[k] for k, v in getattr(sim.solver, "solves_on", {True: 0, False: 0}).items()}
-    taken_over = getattr(sim.solver, "solves_taken_over", 0) - taken_over
+    take_overs = getattr(sim.solver, "take_overs", 0) - take_overs
     launches.active = reads.active = False
     profile = None
     if cfg.get("profile"):
@@ -232,7 +232,7 @@ def worker(cfg: dict) -> dict:
             "host_reads_per_step": reads.n / n, "gpu_paths": sim.gpu_paths,
             "launches": per_step, "profile": profile, **amg,
             "ppe_workers": getattr(sim.solver, "workers", 1), "two_core_solves": on[True], "one_core_solves": on[False],
-            "solves_taken_over": taken_over,
+            "take_overs": take_overs,
             "sim_time_at_end": sim.t, "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
 
 

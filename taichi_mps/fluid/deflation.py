@@ -205,7 +205,7 @@ class BlockDeflation:
 
     def enable_workers(self):
         """Allocate the two workers' coarse sums (two_domain.py), once."""
-        if getattr(self, "g_worker", None) is None:
+        if self.g_worker is None:
             self.g_worker = ti.field(ti.f64, (2, self.capacity))
 
     @ti.func

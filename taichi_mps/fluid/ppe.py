@@ -119,7 +119,7 @@ class PCGSolver:
             self.two_domain = TwoDomainSolve(self)
             self.kernel_choice = KernelChoice(ti.lang.impl.current_cfg().cpu_max_num_threads >= 2)
             self.solves_on = {True: 0, False: 0}   # solves on two workers / on one (KernelChoice)
-            self.solves_taken_over = 0             # two-worker solves that one worker finished alone
+            self.take_overs = 0                    # times one worker took over the other's shares (two_domain.py)
         self.iterations = 0
         self.residual = 0.0
 
@@ -565,13 +565,13 @@ class PCGSolver:
         warm = int(self.warm_start)
         self.solves_on[parallel] += 1
         t0 = time.perf_counter()
-        it, res, checks, aborted, taken_over, _ = self.two_domain.run(tol, self.max_iterations, warm, int(parallel))
-        self.solves_taken_over += int(taken_over)
+        it, res, checks, aborted, take_overs = self.two_domain.run(tol, self.max_iterations, warm, int(parallel))
+        self.take_overs += int(take_overs)
         if aborted:
             choice.aborted()
             log.warning("the two-worker pressure solve waited seconds at a barrier (the second core did not run "
                         "alongside the first); solving on one core from now on")
-            it, res, checks, _, _, _ = self.two_domain.run_one_core(tol, self.max_iterations, warm)
+            it, res, checks, _, _ = self.two_domain.run_one_core(tol, self.max_iterations, warm)
         else:
             choice.record(parallel, time.perf_counter() - t0, int(it))
         self.two_domain.scatter_solution()

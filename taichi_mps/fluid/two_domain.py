@@ -53,7 +53,9 @@ PATIENCE_US, PATIENCE_US_PER_ROW = 100.0, 0.02   # how long an off worker waits 
 # slots of sync, on separate cache lines: LIMIT + 1, 2, 3 hold the grace, the window and the patience in spins,
 # LIMIT + 4..6 the test hook; VERSION + 1..3 the state published for a rejoining worker (ints; the floats: snap)
 ARRIVALS, LIMIT, ABORT, CLAIMED, STOLEN, FINISHED, VERSION = 16, 32, 48, 64, 96, 112, 128
-OFF, SOLO, JOINS = 0, 1, 2   # slots of a worker's row of state
+SHARES = LIMIT + 7   # 2, read from memory as the shares' loop count: with the constant 2, LLVM unrolls the loops
+#                      and the plain two-domain run's bits changed (state_hash two_domains after 30 steps)
+OFF, SOLO = 0, 1   # slots of a worker's row of state
 
 
 @ti.data_oriented
@@ -71,7 +73,7 @@ class TwoDomainSolve:
         self.hold = (0, 0, 0)
         self.sync = ti.field(ti.i32, 144)
         self.snap = ti.field(float, 16)
-        self.state = ti.field(ti.i32, (2, 32))   # per worker: OFF, SOLO, JOINS; a worker's row is 128 bytes
+        self.state = ti.field(ti.i32, (2, 32))   # per worker: OFF, SOLO; a worker's row is 128 bytes
         self.turns = ti.field(ti.i32, (2, 2))    # worker w's shares in its turns: (w, 1 - w), read from memory: with
         #                                          the share index computed (w = j on one core), LLVM specialised the
         #                                          one-core path, and its bits differed from the two-core path's
@@ -210,7 +212,6 @@ class TwoDomainSolve:
                 idle = 0
         if at:
             self.state[me, OFF] = 0
-            self.state[me, JOINS] = self.state[me, JOINS] + 1
         return at
 
     @ti.func
@@ -403,7 +404,7 @@ class TwoDomainSolve:
     @ti.func
     def true_residual_sq(self, me, two, gen) -> float:
         """|b - A x|^2 = |(P + L) r^|^2 over all rows: each worker's share, then their sum (phase ``gen``)."""
-        for j in range(2):
+        for j in range(self.sync[SHARES]):
             w = self.share(j, me, two, gen, 0)
             if w >= 0:
                 q = self.rows(w)
@@ -428,7 +429,7 @@ class TwoDomainSolve:
         gen = 1
         tol2 = tol * tol
         self.take_own(me, two, gen)
-        for j in range(2):
+        for j in range(self.sync[SHARES]):
             w = self.share(j, me, two, gen, 0)
             if w >= 0:
                 q = self.rows(w)
@@ -440,7 +441,7 @@ class TwoDomainSolve:
                 self.done(two)
         aborted = self.sync_point(me, two, gen)     # every row gathered, the domains factored
         gen += 1
-        for j in range(2):
+        for j in range(self.sync[SHARES]):
             w = self.share(j, me, two, gen, 0)
             if w >= 0:
                 q = self.rows(w)
@@ -459,7 +460,7 @@ class TwoDomainSolve:
         if (rr > tol2 * bb and bb > 0.0 and aborted == 0) or self.is_off(me, two):   # off: to rejoin below
             if ti.static(deflate):                    # DEF1: r~ = P r = r - W E^-1 Z^T r (a serial step)
                 gen += 1
-                for j in range(2):
+                for j in range(self.sync[SHARES]):
                     w = self.share(j, me, two, gen, 0)
                     if w == 0:
                         m = self.ps.num_ordered[None]
@@ -472,7 +473,7 @@ class TwoDomainSolve:
                 deflated = self.sync[ABORT + 4]
                 if deflated:
                     gen += 1
-                    for j in range(2):
+                    for j in range(self.sync[SHARES]):
                         w = self.share(j, me, two, gen, 0)
                         if w >= 0:
                             q = self.rows(w)
@@ -481,7 +482,7 @@ class TwoDomainSolve:
                     aborted = aborted | self.sync_point(me, two, gen)
                     rr = self.combined(1)
             gen += 1
-            for j in range(2):
+            for j in range(self.sync[SHARES]):
                 w = self.share(j, me, two, gen, 0)
                 if w >= 0:
                     q = self.rows(w)
@@ -489,7 +490,7 @@ class TwoDomainSolve:
                     self.done(two)
             aborted = aborted | self.sync_point(me, two, gen)
             gen += 1
-            for j in range(2):
+            for j in range(self.sync[SHARES]):
                 w = self.share(j, me, two, gen, 0)
                 if w >= 0:
                     q = self.rows(w)
@@ -524,7 +525,7 @@ class TwoDomainSolve:
                 if k >= max_it or aborted:
                     break
                 gen += 1
-                for j in range(2):
+                for j in range(self.sync[SHARES]):
                     w = self.share(j, me, two, gen, 1)
                     if w >= 0:
                         q = self.rows(w)
@@ -537,7 +538,7 @@ class TwoDomainSolve:
                 if aborted:
                     break
                 gen += 1
-                for j in range(2):
+                for j in range(self.sync[SHARES]):
                     w = self.share(j, me, two, gen, 0)
                     if w >= 0:
                         q = self.rows(w)
@@ -552,7 +553,7 @@ class TwoDomainSolve:
                     if deflated:
                         self.sync_point(me, two, gen)
                         gen += 1
-                        for j in range(2):
+                        for j in range(self.sync[SHARES]):
                             w = self.share(j, me, two, gen, 0)
                             if w == 0:
                                 self.s.deflation.combine_workers()
@@ -561,7 +562,7 @@ class TwoDomainSolve:
                                 self.done(two)
                         self.sync_point(me, two, gen)
                         gen += 1
-                        for j in range(2):
+                        for j in range(self.sync[SHARES]):
                             w = self.share(j, me, two, gen, 0)
                             if w >= 0:
                                 q = self.rows(w)
@@ -569,7 +570,7 @@ class TwoDomainSolve:
                                 self.done(two)
                 self.sync_point(me, two, gen)
                 gen += 1
-                for j in range(2):
+                for j in range(self.sync[SHARES]):
                     w = self.share(j, me, two, gen, 0)
                     if w >= 0:
                         q = self.rows(w)
@@ -578,7 +579,7 @@ class TwoDomainSolve:
                 self.sync_point(me, two, gen)
                 alpha = rz / self.combined(4)
                 gen += 1
-                for j in range(2):
+                for j in range(self.sync[SHARES]):
                     w = self.share(j, me, two, gen, 0)
                     if w >= 0:
                         q = self.rows(w)
@@ -611,7 +612,7 @@ class TwoDomainSolve:
             if ti.static(deflate):                    # x = x~ + Z E^-1 Z^T (b - A x~)
                 if deflated and aborted == 0:
                     gen += 1
-                    for j in range(2):
+                    for j in range(self.sync[SHARES]):
                         w = self.share(j, me, two, gen, 0)
                         if w >= 0:
                             q = self.rows(w)
@@ -620,7 +621,7 @@ class TwoDomainSolve:
                             self.done(two)
                     self.sync_point(me, two, gen)
                     gen += 1
-                    for j in range(2):
+                    for j in range(self.sync[SHARES]):
                         w = self.share(j, me, two, gen, 0)
                         if w == 0:
                             self.s.deflation.solve_restricted(self.s.Ap, self.ps.num_ordered[None])
@@ -628,16 +629,15 @@ class TwoDomainSolve:
                             self.done(two)
                     self.sync_point(me, two, gen)
                     gen += 1
-                    for j in range(2):
+                    for j in range(self.sync[SHARES]):
                         w = self.share(j, me, two, gen, 0)
                         if w >= 0:
                             q = self.rows(w)
                             self.recover(q[0], q[1])
                             self.recover(q[2], q[3])
-        if two:
-            if self.state[me, OFF] == 0:
-                ti.atomic_max(self.sync[FINISHED], 1)
         if self.is_off(me, two) == 0:                # both workers hold the same values: the same bits
+            if two:
+                ti.atomic_max(self.sync[FINISHED], 1)
             res = 0.0
             if bb > 0.0:
                 res = ti.sqrt(rr / bb)
@@ -647,9 +647,9 @@ class TwoDomainSolve:
 
     @ti.kernel
     def _run(self, tol: float, max_it: ti.i32, warm: ti.i32, two: ti.i32, spin_limit: ti.i32,
-             grace: ti.i32, window: ti.i32, patience: ti.i32, hold: ti.types.vector(3, ti.i32)) -> ti.types.vector(6, float):
+             grace: ti.i32, window: ti.i32, patience: ti.i32, hold: ti.types.vector(3, ti.i32)) -> ti.types.vector(5, float):
         """The whole solve, on two workers (``two`` = 1) or on one (0: worker 0 does both shares in turn); returns
-        [iterations, residual, true-residual checks, aborted, 1 if a worker took over the other's shares]. One
+        [iterations, residual, true-residual checks, aborted, take-overs (times a worker took the other's shares)]. One
         compiled body with one call of ``solve`` serves both, so both do the same operations in the same order: the
         same bits (two kernels compiled from the same functions did not always: fast-math lets LLVM vectorise a
         reduction in one and not the other). The pressure is left alone: ``scatter_solution`` copies x after a
@@ -663,6 +663,7 @@ class TwoDomainSolve:
         self.sync[LIMIT + 4] = hold[0]
         self.sync[LIMIT + 5] = hold[1]
         self.sync[LIMIT + 6] = hold[2]
+        self.sync[SHARES] = 2
         self.sync[FINISHED] = 0
         self.sync[VERSION] = 0
         self.sync[CLAIMED] = 0
@@ -671,15 +672,13 @@ class TwoDomainSolve:
         for w in ti.static(range(2)):
             self.state[w, OFF] = 0
             self.state[w, SOLO] = 0
-            self.state[w, JOINS] = 0
         for item in range(2 * WORKER_STRIDE):
             if item % WORKER_STRIDE == 0:
                 me = item // WORKER_STRIDE
                 if two != 0 or me == 0:
                     self.solve(me, two, tol, max_it, warm)
         return ti.Vector([self.s.scalars[0], self.s.scalars[1], self.s.scalars[2],
-                          ti.cast(self.sync[ABORT], float), ti.cast(self.sync[STOLEN], float),
-                          ti.cast(self.state[0, JOINS] + self.state[1, JOINS], float)])
+                          ti.cast(self.sync[ABORT], float), ti.cast(self.sync[STOLEN], float)])
 
     def run(self, tol: float, max_it: int, warm: int, two: int):
         return self._run(tol, max_it, warm, two, self.spin_limit, self.grace, self.window, self.patience,
