@@ -14,7 +14,11 @@ sequence of phases numbered ``gen``; each has two shares, worker 0's rows (domai
 iteration: the separator's backward sweep; both domains' backward sweeps and forward sweeps; the separator's
 forward sweep; the updates (and one more phase at a convergence check). Each dot product is summed per share (in
 row order) and the two sums added in one order, so the result is the same on every run, whatever the timing and
-whoever did which share, and the same compiled body runs both shares in turn on one core.
+whoever did which share, and the same compiled body runs both shares in turn on one core. ``solve`` is one loop over
+the phases: the shares of the current one (``phase_share``: a branch per phase code), its sync point, then the next
+phase, which every worker picks from the same sums. The claims, take-overs and waits below are thus compiled once,
+not once per phase (inlined at each of the 16 phase sites they doubled the kernel's compile time: a cold first step
+at 5k particles took 27 s, against 12 s now).
 
 The shares are claimed, not owned (atomic max of ``gen`` on a per-share counter, sequentially consistent in
 Taichi's LLVM code, as are the arrival counter and the other flags, so the stores before them are visible after):
@@ -56,6 +60,11 @@ ARRIVALS, LIMIT, ABORT, CLAIMED, STOLEN, FINISHED, VERSION = 16, 32, 48, 64, 96,
 SHARES = LIMIT + 7   # 2, read from memory as the shares' loop count: with the constant 2, LLVM unrolls the loops
 #                      and the plain two-domain run's bits changed (state_hash two_domains after 30 steps)
 OFF, SOLO = 0, 1   # slots of a worker's row of state
+# the phases of a solve (codes, in the order they run; gen numbers the phases as they run). An iteration: the two
+# backward sweeps, (deflated: the coarse solve between them,) the two forward sweeps with the products, the update,
+# and (when the split residual says it may have converged) a check of the true residual
+(GATHER, START, DEF_SETUP, DEF_START, FORWARD_DOMAINS, FORWARD_SEPARATOR, BACKWARD_SEPARATOR, BACKWARD_DOMAINS, COARSE,
+ PRODUCT_DOMAINS, PRODUCT_SEPARATOR, UPDATE, CHECK, FINAL_CHECK, DEF_RESIDUAL, DEF_SOLVE, DEF_RECOVER, END) = range(18)
 
 
 @ti.data_oriented
@@ -402,115 +411,112 @@ class TwoDomainSolve:
         return out
 
     @ti.func
-    def true_residual_sq(self, me, two, gen) -> float:
-        """|b - A x|^2 = |(P + L) r^|^2 over all rows: each worker's share, then their sum (phase ``gen``)."""
-        for j in range(self.sync[SHARES]):
-            w = self.share(j, me, two, gen, 0)
-            if w >= 0:
-                q = self.rows(w)
-                self.partial[w, 7] = self.lower_norm(q[0], q[1]) + self.lower_norm(q[2], q[3])
-                self.done(two)
-        self.sync_point(me, two, gen)
-        return self.combined(7)
-
-    @ti.func
     def combined(self, slot) -> float:
         return self.partial[0, slot] + self.partial[1, slot]
 
     @ti.func
-    def solve(self, me, two, tol, max_it, warm):
-        """The PCG solve as worker ``me`` when two workers run (``two``), or as both in turn on one core. The solve
-        is a sequence of phases numbered ``gen``, each of two shares (worker 0's and worker 1's rows; a serial step
-        is share 0, with nothing in share 1) and ending at a sync point. Every sum is per share, then share 0's +
-        share 1's, whoever did them: the same bits on one core, on two, or when one worker took over the other's
-        shares."""
-        deflate = ti.static(self.s.deflate)
-        mx = self.ps.max_neighbours
-        gen = 1
-        tol2 = tol * tol
-        self.take_own(me, two, gen)
-        for j in range(self.sync[SHARES]):
-            w = self.share(j, me, two, gen, 0)
-            if w >= 0:
-                q = self.rows(w)
-                self.s.gather_rows(q[0], q[1], q[0] * mx, warm)   # each range from its own first entry
-                self.s.gather_rows(q[2], q[3], q[2] * mx, warm)
-                self.upper_sums(q[0], q[1])
-                self.upper_sums(q[2], q[3])
-                self.factor(q[0], q[1])
-                self.done(two)
-        aborted = self.sync_point(me, two, gen)     # every row gathered, the domains factored
-        gen += 1
-        for j in range(self.sync[SHARES]):
-            w = self.share(j, me, two, gen, 0)
-            if w >= 0:
-                q = self.rows(w)
-                self.factor(q[2], q[3])
-                start = self.residual(q[0], q[1]) + self.residual(q[2], q[3])
-                self.partial[w, 0] = start[0]
-                self.partial[w, 1] = start[1]
-                self.done(two)
-        aborted = aborted | self.sync_point(me, two, gen)
-        bb = self.combined(0)
-        rr = self.combined(1)
-        it = 0
-        checks = 0
-        done = 0
-        deflated = 0
-        if (rr > tol2 * bb and bb > 0.0 and aborted == 0) or self.is_off(me, two):   # off: to rejoin below
-            if ti.static(deflate):                    # DEF1: r~ = P r = r - W E^-1 Z^T r (a serial step)
-                gen += 1
-                for j in range(self.sync[SHARES]):
-                    w = self.share(j, me, two, gen, 0)
-                    if w == 0:
-                        m = self.ps.num_ordered[None]
-                        self.sync[ABORT + 4] = self.s.deflation.setup(self.s, m)
-                        if self.sync[ABORT + 4]:
-                            self.s.deflation.solve_restricted(self.s.r, m)
-                    if w >= 0:
-                        self.done(two)
-                aborted = aborted | self.sync_point(me, two, gen)
-                deflated = self.sync[ABORT + 4]
+    def phase_share(self, phase, w, warm, beta, alpha, deflated):
+        """Share w of ``phase`` (a phase code): the pass over its rows, its sums into ``partial[w]`` (slots 0-7).
+        A serial phase is share 0; share 1 of it does nothing."""
+        q = self.rows(w)
+        if phase == GATHER:                          # every row gathered, the domains factored
+            mx = self.ps.max_neighbours
+            self.s.gather_rows(q[0], q[1], q[0] * mx, warm)   # each range from its own first entry
+            self.s.gather_rows(q[2], q[3], q[2] * mx, warm)
+            self.upper_sums(q[0], q[1])
+            self.upper_sums(q[2], q[3])
+            self.factor(q[0], q[1])
+        elif phase == START:                         # the separator factored, r = b - A x
+            self.factor(q[2], q[3])
+            start = self.residual(q[0], q[1]) + self.residual(q[2], q[3])
+            self.partial[w, 0] = start[0]
+            self.partial[w, 1] = start[1]
+        elif phase == DEF_SETUP:                     # DEF1: r~ = P r = r - W E^-1 Z^T r (serial)
+            if ti.static(self.s.deflate):
+                if w == 0:
+                    m = self.ps.num_ordered[None]
+                    self.sync[ABORT + 4] = self.s.deflation.setup(self.s, m)
+                    if self.sync[ABORT + 4]:
+                        self.s.deflation.solve_restricted(self.s.r, m)
+        elif phase == DEF_START:
+            if ti.static(self.s.deflate):
+                self.partial[w, 1] = self.deflate_rows(q[0], q[1]) + self.deflate_rows(q[2], q[3])
+        elif phase == FORWARD_DOMAINS:
+            self.forward(q[0], q[1])
+        elif phase == FORWARD_SEPARATOR:
+            self.forward(q[2], q[3])
+            sums = self.split_start(q[0], q[1]) + self.split_start(q[2], q[3])
+            self.partial[w, 2] = sums[0]
+            self.partial[w, 3] = sums[1]
+        elif phase == BACKWARD_SEPARATOR:            # an iteration's first phase
+            if ti.static(self.s.deflate):
                 if deflated:
-                    gen += 1
-                    for j in range(self.sync[SHARES]):
-                        w = self.share(j, me, two, gen, 0)
-                        if w >= 0:
-                            q = self.rows(w)
-                            self.partial[w, 1] = self.deflate_rows(q[0], q[1]) + self.deflate_rows(q[2], q[3])
-                            self.done(two)
-                    aborted = aborted | self.sync_point(me, two, gen)
-                    rr = self.combined(1)
+                    self.s.deflation.clear_worker(w)
+            self.backward_direction(w, q[2], q[3], beta, deflated)
+        elif phase == BACKWARD_DOMAINS:
+            self.backward_direction(w, q[0], q[1], beta, deflated)
+            if deflated == 0:                        # deflated: y between the sweeps, in phases of their own
+                self.partial[w, 4] = self.forward_product(q[0], q[1], deflated)
+        elif phase == COARSE:                        # y = E^-1 (g_0 + g_1) (serial)
+            if ti.static(self.s.deflate):
+                if w == 0:
+                    self.s.deflation.combine_workers()
+                    self.s.deflation.solve_coarse()
+        elif phase == PRODUCT_DOMAINS:
+            self.partial[w, 4] = self.forward_product(q[0], q[1], deflated)
+        elif phase == PRODUCT_SEPARATOR:
+            self.partial[w, 4] = self.partial[w, 4] + self.forward_product(q[2], q[3], deflated)
+        elif phase == UPDATE:
+            sums2 = self.update(q[0], q[1], alpha) + self.update(q[2], q[3], alpha)
+            self.partial[w, 5] = sums2[0]
+            self.partial[w, 6] = sums2[1]
+        elif phase == CHECK or phase == FINAL_CHECK:  # |b - A x|^2 = |(P + L) r^|^2
+            self.partial[w, 7] = self.lower_norm(q[0], q[1]) + self.lower_norm(q[2], q[3])
+        elif phase == DEF_RESIDUAL:                  # x = x~ + Z E^-1 Z^T (b - A x~)
+            if ti.static(self.s.deflate):
+                self.residual_into_ap(q[0], q[1])
+                self.residual_into_ap(q[2], q[3])
+        elif phase == DEF_SOLVE:
+            if ti.static(self.s.deflate):
+                if w == 0:
+                    self.s.deflation.solve_restricted(self.s.Ap, self.ps.num_ordered[None])
+        elif phase == DEF_RECOVER:
+            if ti.static(self.s.deflate):
+                self.recover(q[0], q[1])
+                self.recover(q[2], q[3])
+
+    @ti.func
+    def solve(self, me, two, tol, max_it, warm):
+        """The PCG solve as worker ``me`` when two workers run (``two``), or as both in turn on one core: a loop over
+        phases, numbered ``gen``, each of two shares (``phase_share``) and ending at a sync point, after which every
+        worker picks the next phase from the same sums. Every sum is per share, then share 0's + share 1's, whoever
+        did them: the same bits on one core, on two, or when one worker took over the other's shares. A worker that
+        is off at a phase's start rejoins at a solo worker's iteration start, with its state, or leaves."""
+        tol2 = tol * tol
+        gen = 0
+        phase = GATHER
+        aborted = 0
+        bb = 0.0
+        rr = 0.0
+        rz = 0.0
+        rz_new = 0.0
+        hh = 0.0
+        ratio2 = 0.0
+        beta = 0.0
+        alpha = 0.0
+        it = 0
+        k = 0
+        checks = 0
+        deflated = 0
+        self.take_own(me, two, 1)
+        while phase != END:
             gen += 1
-            for j in range(self.sync[SHARES]):
-                w = self.share(j, me, two, gen, 0)
-                if w >= 0:
-                    q = self.rows(w)
-                    self.forward(q[0], q[1])
-                    self.done(two)
-            aborted = aborted | self.sync_point(me, two, gen)
-            gen += 1
-            for j in range(self.sync[SHARES]):
-                w = self.share(j, me, two, gen, 0)
-                if w >= 0:
-                    q = self.rows(w)
-                    self.forward(q[2], q[3])
-                    sums = self.split_start(q[0], q[1]) + self.split_start(q[2], q[3])
-                    self.partial[w, 2] = sums[0]
-                    self.partial[w, 3] = sums[1]
-                    self.done(two)
-            aborted = aborted | self.sync_point(me, two, gen)
-            rz = self.combined(2)
-            hh = self.combined(3)
-            ratio2 = rr / hh
-            beta = 0.0
-            k = 0
-            while True:
-                if self.is_off(me, two):             # rejoin at a solo worker's iteration start, with its state
-                    at = self.rejoin(me)
-                    if at == 0:
-                        break
-                    gen = at - 1
+            if self.is_off(me, two):
+                at = self.rejoin(me)
+                phase = END
+                if at:
+                    gen = at
+                    phase = BACKWARD_SEPARATOR
                     k = self.sync[VERSION + 1]
                     checks = self.sync[VERSION + 2]
                     deflated = self.sync[VERSION + 3]
@@ -519,122 +525,76 @@ class TwoDomainSolve:
                     ratio2 = self.snap[2]
                     bb = self.snap[3]
                     it = k
-                elif two:
-                    if self.state[me, SOLO]:
-                        self.publish(k, gen + 1, checks, deflated, beta, rz, ratio2, bb)
-                if k >= max_it or aborted:
-                    break
-                gen += 1
+            elif phase == BACKWARD_SEPARATOR and two:
+                if self.state[me, SOLO]:
+                    self.publish(k, gen, checks, deflated, beta, rz, ratio2, bb)
+            if phase == BACKWARD_SEPARATOR and k >= max_it:
+                phase = FINAL_CHECK                   # the phase the solo worker published
+            if phase != END:
                 for j in range(self.sync[SHARES]):
-                    w = self.share(j, me, two, gen, 1)
+                    w = self.share(j, me, two, gen, phase == BACKWARD_SEPARATOR)
                     if w >= 0:
-                        q = self.rows(w)
-                        if ti.static(deflate):
-                            if deflated:
-                                self.s.deflation.clear_worker(w)
-                        self.backward_direction(w, q[2], q[3], beta, deflated)
+                        self.phase_share(phase, w, warm, beta, alpha, deflated)
                         self.done(two)
-                aborted = aborted | self.sync_point(me, two, gen)
-                if aborted:
-                    break
-                gen += 1
-                for j in range(self.sync[SHARES]):
-                    w = self.share(j, me, two, gen, 0)
-                    if w >= 0:
-                        q = self.rows(w)
-                        self.backward_direction(w, q[0], q[1], beta, deflated)
-                        coarse = 0                    # deflated: y between the sweeps, in phases of its own
-                        if ti.static(deflate):
-                            coarse = deflated
-                        if coarse == 0:
-                            self.partial[w, 4] = self.forward_product(q[0], q[1], deflated)
-                        self.done(two)
-                if ti.static(deflate):                # y = E^-1 (g_0 + g_1) (a serial step)
-                    if deflated:
-                        self.sync_point(me, two, gen)
-                        gen += 1
-                        for j in range(self.sync[SHARES]):
-                            w = self.share(j, me, two, gen, 0)
-                            if w == 0:
-                                self.s.deflation.combine_workers()
-                                self.s.deflation.solve_coarse()
-                            if w >= 0:
-                                self.done(two)
-                        self.sync_point(me, two, gen)
-                        gen += 1
-                        for j in range(self.sync[SHARES]):
-                            w = self.share(j, me, two, gen, 0)
-                            if w >= 0:
-                                q = self.rows(w)
-                                self.partial[w, 4] = self.forward_product(q[0], q[1], deflated)
-                                self.done(two)
-                self.sync_point(me, two, gen)
-                gen += 1
-                for j in range(self.sync[SHARES]):
-                    w = self.share(j, me, two, gen, 0)
-                    if w >= 0:
-                        q = self.rows(w)
-                        self.partial[w, 4] = self.partial[w, 4] + self.forward_product(q[2], q[3], deflated)
-                        self.done(two)
-                self.sync_point(me, two, gen)
-                alpha = rz / self.combined(4)
-                gen += 1
-                for j in range(self.sync[SHARES]):
-                    w = self.share(j, me, two, gen, 0)
-                    if w >= 0:
-                        q = self.rows(w)
-                        sums2 = self.update(q[0], q[1], alpha) + self.update(q[2], q[3], alpha)
-                        self.partial[w, 5] = sums2[0]
-                        self.partial[w, 6] = sums2[1]
-                        self.done(two)
-                self.sync_point(me, two, gen)
-                if self.is_off(me, two):
-                    continue
-                rz_new = self.combined(5)
-                hh = self.combined(6)
-                it = k + 1
-                if ratio2 * hh <= tol2 * bb:
-                    gen += 1
-                    rr = self.true_residual_sq(me, two, gen)
-                    if self.is_off(me, two):
-                        continue
-                    checks += 1
-                    if rr <= tol2 * bb:
-                        done = 1
-                        break
+                if phase != DEF_RECOVER:
+                    aborted = aborted | self.sync_point(me, two, gen)
+                nxt = phase + 1                      # the next phase (by default the next code), from the sums
+                if aborted:                          # that every worker holds
+                    nxt = END
+                elif phase == START:
+                    bb = self.combined(0)
+                    rr = self.combined(1)
+                    nxt = END
+                    if rr > tol2 * bb and bb > 0.0:
+                        nxt = FORWARD_DOMAINS
+                        if ti.static(self.s.deflate):
+                            nxt = DEF_SETUP
+                elif phase == DEF_SETUP:
+                    deflated = self.sync[ABORT + 4]
+                    if deflated == 0:
+                        nxt = FORWARD_DOMAINS
+                elif phase == DEF_START:
+                    rr = self.combined(1)
+                elif phase == FORWARD_SEPARATOR:
+                    rz = self.combined(2)
+                    hh = self.combined(3)
                     ratio2 = rr / hh
-                beta = rz_new / rz
-                rz = rz_new
-                k += 1
-            if not done and aborted == 0:
-                gen += 1
-                rr = self.true_residual_sq(me, two, gen)
-            if ti.static(deflate):                    # x = x~ + Z E^-1 Z^T (b - A x~)
-                if deflated and aborted == 0:
-                    gen += 1
-                    for j in range(self.sync[SHARES]):
-                        w = self.share(j, me, two, gen, 0)
-                        if w >= 0:
-                            q = self.rows(w)
-                            self.residual_into_ap(q[0], q[1])
-                            self.residual_into_ap(q[2], q[3])
-                            self.done(two)
-                    self.sync_point(me, two, gen)
-                    gen += 1
-                    for j in range(self.sync[SHARES]):
-                        w = self.share(j, me, two, gen, 0)
-                        if w == 0:
-                            self.s.deflation.solve_restricted(self.s.Ap, self.ps.num_ordered[None])
-                        if w >= 0:
-                            self.done(two)
-                    self.sync_point(me, two, gen)
-                    gen += 1
-                    for j in range(self.sync[SHARES]):
-                        w = self.share(j, me, two, gen, 0)
-                        if w >= 0:
-                            q = self.rows(w)
-                            self.recover(q[0], q[1])
-                            self.recover(q[2], q[3])
+                    beta = 0.0
+                    k = 0
+                elif phase == BACKWARD_DOMAINS:
+                    if deflated == 0:
+                        nxt = PRODUCT_SEPARATOR
+                elif phase == PRODUCT_SEPARATOR:
+                    alpha = rz / self.combined(4)
+                elif phase == UPDATE or phase == CHECK:
+                    converged = 0
+                    nxt = BACKWARD_SEPARATOR
+                    if phase == UPDATE:
+                        rz_new = self.combined(5)
+                        hh = self.combined(6)
+                        it = k + 1
+                        if ratio2 * hh <= tol2 * bb:  # the split residual says it may have converged
+                            nxt = CHECK
+                    else:
+                        rr = self.combined(7)
+                        checks += 1
+                        if rr <= tol2 * bb:
+                            converged = 1
+                        else:
+                            ratio2 = rr / hh
+                    if converged:
+                        nxt = END
+                        if deflated:
+                            nxt = DEF_RESIDUAL
+                    elif nxt == BACKWARD_SEPARATOR:
+                        beta = rz_new / rz
+                        rz = rz_new
+                        k += 1
+                elif phase == FINAL_CHECK:
+                    rr = self.combined(7)
+                    if deflated == 0:
+                        nxt = END
+                phase = nxt
         if self.is_off(me, two) == 0:                # both workers hold the same values: the same bits
             if two:
                 ti.atomic_max(self.sync[FINISHED], 1)
