@@ -843,7 +843,9 @@ def resolve_method(cfg) -> str:
 def resolve_deflation_block(cfg, num_particles: int, precision: str = "f64") -> int:
     """mps.pressure_solver.deflation_block with 'auto' resolved (see DEFLATION_MIN_PARTICLES); off in f32, where
     the deflated iteration (DEF1) can stall: the dam break's first solve, from the lattice, stopped at a residual
-    of 1.1e-2 after 2000 iterations (undeflated: converged)."""
+    of 1.1e-2 after 2000 iterations (undeflated: converged). Measured again with blocks of 6 (PPE to 1e-6): every
+    cold start fails, and warm-started solves converge in 18-25 iterations for ~200 steps at 9k and then fail
+    (7 of 40 solves at the iteration limit, the run diverged at step 249)."""
     if cfg.deflation_block != "auto":
         return int(cfg.deflation_block)
     if precision == "f32":
