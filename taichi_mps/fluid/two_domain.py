@@ -529,14 +529,15 @@ class TwoDomainSolve:
                 if self.state[me, SOLO]:
                     self.publish(k, gen, checks, deflated, beta, rz, ratio2, bb)
             if phase == BACKWARD_SEPARATOR and k >= max_it:
-                phase = FINAL_CHECK                   # the phase the solo worker published
+                phase = FINAL_CHECK                   # with the gen a solo worker published: one that rejoins
+                #                                       here does its share of the final check
             if phase != END:
                 for j in range(self.sync[SHARES]):
                     w = self.share(j, me, two, gen, phase == BACKWARD_SEPARATOR)
                     if w >= 0:
                         self.phase_share(phase, w, warm, beta, alpha, deflated)
                         self.done(two)
-                if phase != DEF_RECOVER:
+                if phase != DEF_RECOVER:              # the last phase: the kernel's end joins the workers
                     aborted = aborted | self.sync_point(me, two, gen)
                 nxt = phase + 1                      # the next phase (by default the next code), from the sums
                 if aborted:                          # that every worker holds
