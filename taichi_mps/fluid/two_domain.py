@@ -18,7 +18,7 @@ whoever did which share, and the same compiled body runs both shares in turn on 
 the phases: the shares of the current one (``phase_share``: a branch per phase code), its sync point, then the next
 phase, which every worker picks from the same sums. The claims, take-overs and waits below are thus compiled once,
 not once per phase (inlined at each of the 16 phase sites they doubled the kernel's compile time: a cold first step
-at 5k particles took 27 s, against 12 s now).
+at 9k particles took 29 s), and each row pass appears once: the kernel compiles in ~6 s, the first step in ~9 s.
 
 The shares are claimed, not owned (atomic max of ``gen`` on a per-share counter, sequentially consistent in
 Taichi's LLVM code, as are the arrival counter and the other flags, so the stores before them are visible after):
@@ -415,75 +415,88 @@ class TwoDomainSolve:
         return self.partial[0, slot] + self.partial[1, slot]
 
     @ti.func
+    def part(self, q, k) -> ti.types.vector(2, ti.i32):
+        """[lo, hi) of part k of a share's rows (``rows``): 0 the domain's, 1 the separator's."""
+        out = ti.Vector([q[0], q[1]])
+        if k == 1:
+            out = ti.Vector([q[2], q[3]])
+        return out
+
+    @ti.func
     def phase_share(self, phase, w, warm, beta, alpha, deflated):
-        """Share w of ``phase`` (a phase code): the pass over its rows, its sums into ``partial[w]`` (slots 0-7).
-        A serial phase is share 0; share 1 of it does nothing."""
+        """Share w of ``phase`` (a phase code): the passes over its rows, its sums into ``partial[w]`` (slots 0-7).
+        A serial phase is share 0; share 1 of it does nothing. Each pass appears once (on the rows of one part, or
+        summed over both in a loop whose count is read from memory, so that LLVM does not copy its body), which
+        keeps the kernel's compile time down."""
+        deflate = ti.static(self.s.deflate)
         q = self.rows(w)
-        if phase == GATHER:                          # every row gathered, the domains factored
-            mx = self.ps.max_neighbours
-            self.s.gather_rows(q[0], q[1], q[0] * mx, warm)   # each range from its own first entry
-            self.s.gather_rows(q[2], q[3], q[2] * mx, warm)
-            self.upper_sums(q[0], q[1])
-            self.upper_sums(q[2], q[3])
-            self.factor(q[0], q[1])
-        elif phase == START:                         # the separator factored, r = b - A x
-            self.factor(q[2], q[3])
-            start = self.residual(q[0], q[1]) + self.residual(q[2], q[3])
-            self.partial[w, 0] = start[0]
-            self.partial[w, 1] = start[1]
-        elif phase == DEF_SETUP:                     # DEF1: r~ = P r = r - W E^-1 Z^T r (serial)
-            if ti.static(self.s.deflate):
-                if w == 0:
+        on_separator = phase == START or phase == FORWARD_SEPARATOR or phase == BACKWARD_SEPARATOR or \
+            phase == PRODUCT_SEPARATOR
+        one = self.part(q, ti.cast(on_separator, ti.i32))   # the rows of a single-part pass
+        if phase == GATHER:                          # every row gathered, the domains factored (below)
+            for k in range(self.sync[SHARES]):
+                r = self.part(q, k)
+                self.s.gather_rows(r[0], r[1], r[0] * self.ps.max_neighbours, warm)   # from the range's own entry
+                self.upper_sums(r[0], r[1])
+        if phase == GATHER or phase == START:        # MIC(0): the domain's diagonal, then the separator's
+            self.factor(one[0], one[1])
+        if phase == FORWARD_DOMAINS or phase == FORWARD_SEPARATOR:
+            self.forward(one[0], one[1])
+        if phase == BACKWARD_SEPARATOR or phase == BACKWARD_DOMAINS:   # BACKWARD_SEPARATOR: an iteration's first
+            if ti.static(deflate):
+                if deflated and phase == BACKWARD_SEPARATOR:
+                    self.s.deflation.clear_worker(w)
+            self.backward_direction(w, one[0], one[1], beta, deflated)
+        if (phase == BACKWARD_DOMAINS and deflated == 0) or phase == PRODUCT_DOMAINS or phase == PRODUCT_SEPARATOR:
+            base = 0.0                               # deflated: y between the sweeps, in phases of their own
+            if phase == PRODUCT_SEPARATOR:
+                base = self.partial[w, 4]
+            self.partial[w, 4] = base + self.forward_product(one[0], one[1], deflated)
+        if phase == START or phase == FORWARD_SEPARATOR or phase == UPDATE or phase == CHECK or \
+                phase == FINAL_CHECK or phase == DEF_START or phase == DEF_RESIDUAL or phase == DEF_RECOVER:
+            sums = ti.Vector([0.0, 0.0])             # passes over both parts, summed in part order
+            for k in range(self.sync[SHARES]):
+                r = self.part(q, k)
+                if phase == START:                   # r = b - A x: [b^2, r^2]
+                    sums += self.residual(r[0], r[1])
+                elif phase == FORWARD_SEPARATOR:
+                    sums += self.split_start(r[0], r[1])
+                elif phase == UPDATE:
+                    sums += self.update(r[0], r[1], alpha)
+                elif phase == CHECK or phase == FINAL_CHECK:   # |b - A x|^2 = |(P + L) r^|^2
+                    sums[0] += self.lower_norm(r[0], r[1])
+                elif ti.static(deflate):
+                    if phase == DEF_START:           # DEF1: r~ = P r = r - W E^-1 Z^T r
+                        sums[1] += self.deflate_rows(r[0], r[1])
+                    elif phase == DEF_RESIDUAL:      # x = x~ + Z E^-1 Z^T (b - A x~)
+                        self.residual_into_ap(r[0], r[1])
+                    else:
+                        self.recover(r[0], r[1])
+            if phase == START:
+                self.partial[w, 0] = sums[0]
+                self.partial[w, 1] = sums[1]
+            elif phase == FORWARD_SEPARATOR:
+                self.partial[w, 2] = sums[0]
+                self.partial[w, 3] = sums[1]
+            elif phase == UPDATE:
+                self.partial[w, 5] = sums[0]
+                self.partial[w, 6] = sums[1]
+            elif phase == CHECK or phase == FINAL_CHECK:
+                self.partial[w, 7] = sums[0]
+            elif phase == DEF_START:
+                self.partial[w, 1] = sums[1]
+        if ti.static(deflate):                       # the serial steps (share 0)
+            if w == 0:
+                if phase == DEF_SETUP:
                     m = self.ps.num_ordered[None]
                     self.sync[ABORT + 4] = self.s.deflation.setup(self.s, m)
                     if self.sync[ABORT + 4]:
                         self.s.deflation.solve_restricted(self.s.r, m)
-        elif phase == DEF_START:
-            if ti.static(self.s.deflate):
-                self.partial[w, 1] = self.deflate_rows(q[0], q[1]) + self.deflate_rows(q[2], q[3])
-        elif phase == FORWARD_DOMAINS:
-            self.forward(q[0], q[1])
-        elif phase == FORWARD_SEPARATOR:
-            self.forward(q[2], q[3])
-            sums = self.split_start(q[0], q[1]) + self.split_start(q[2], q[3])
-            self.partial[w, 2] = sums[0]
-            self.partial[w, 3] = sums[1]
-        elif phase == BACKWARD_SEPARATOR:            # an iteration's first phase
-            if ti.static(self.s.deflate):
-                if deflated:
-                    self.s.deflation.clear_worker(w)
-            self.backward_direction(w, q[2], q[3], beta, deflated)
-        elif phase == BACKWARD_DOMAINS:
-            self.backward_direction(w, q[0], q[1], beta, deflated)
-            if deflated == 0:                        # deflated: y between the sweeps, in phases of their own
-                self.partial[w, 4] = self.forward_product(q[0], q[1], deflated)
-        elif phase == COARSE:                        # y = E^-1 (g_0 + g_1) (serial)
-            if ti.static(self.s.deflate):
-                if w == 0:
+                elif phase == COARSE:                # y = E^-1 (g_0 + g_1)
                     self.s.deflation.combine_workers()
                     self.s.deflation.solve_coarse()
-        elif phase == PRODUCT_DOMAINS:
-            self.partial[w, 4] = self.forward_product(q[0], q[1], deflated)
-        elif phase == PRODUCT_SEPARATOR:
-            self.partial[w, 4] = self.partial[w, 4] + self.forward_product(q[2], q[3], deflated)
-        elif phase == UPDATE:
-            sums2 = self.update(q[0], q[1], alpha) + self.update(q[2], q[3], alpha)
-            self.partial[w, 5] = sums2[0]
-            self.partial[w, 6] = sums2[1]
-        elif phase == CHECK or phase == FINAL_CHECK:  # |b - A x|^2 = |(P + L) r^|^2
-            self.partial[w, 7] = self.lower_norm(q[0], q[1]) + self.lower_norm(q[2], q[3])
-        elif phase == DEF_RESIDUAL:                  # x = x~ + Z E^-1 Z^T (b - A x~)
-            if ti.static(self.s.deflate):
-                self.residual_into_ap(q[0], q[1])
-                self.residual_into_ap(q[2], q[3])
-        elif phase == DEF_SOLVE:
-            if ti.static(self.s.deflate):
-                if w == 0:
+                elif phase == DEF_SOLVE:
                     self.s.deflation.solve_restricted(self.s.Ap, self.ps.num_ordered[None])
-        elif phase == DEF_RECOVER:
-            if ti.static(self.s.deflate):
-                self.recover(q[0], q[1])
-                self.recover(q[2], q[3])
 
     @ti.func
     def solve(self, me, two, tol, max_it, warm):
