@@ -106,8 +106,8 @@ def test_two_workers_give_the_one_core_bits_and_the_direct_pressure(deflation_bl
 
 def test_a_timed_out_barrier_falls_back_to_one_core_with_the_same_bits():
     """Worker 1 holds its claimed share of phase 9 for 2^24 spins (the test hook), worker 0 never takes a share over
-    and the spin limit is 2^12: worker 0 gives up waiting for it. The solve reports the abort, the solver solves the same system with the one-core
-    kernel (same bits as a normal solve) and stays on one core."""
+    and the spin limit is 2^12: worker 0 gives up waiting for it. The solve reports the abort, the solver solves the
+    same system with the one-core kernel (same bits as a normal solve) and stays on one core."""
     from taichi_mps.fluid.two_domain import TwoDomainSolve
     from taichi_mps.simulation import Simulation
 

@@ -56,7 +56,7 @@ WINDOW_US = 5.0      # how long a worker running solo leaves the other to rejoin
 PATIENCE_US, PATIENCE_US_PER_ROW = 100.0, 0.02   # how long an off worker waits for a phase to end before it leaves
 # slots of sync, on separate cache lines: LIMIT + 1, 2, 3 hold the grace, the window and the patience in spins,
 # LIMIT + 4..6 the test hook; VERSION + 1..3 the state published for a rejoining worker (ints; the floats: snap)
-ARRIVALS, LIMIT, ABORT, CLAIMED, STOLEN, FINISHED, VERSION = 16, 32, 48, 64, 96, 112, 128
+ARRIVALS, LIMIT, ABORT, CLAIMED, TAKE_OVERS, FINISHED, VERSION = 16, 32, 48, 64, 96, 112, 128
 SHARES = LIMIT + 7   # 2, read from memory as the shares' loop count: with the constant 2, LLVM unrolls the loops
 #                      and the plain two-domain run's bits changed (state_hash two_domains after 30 steps)
 OFF, SOLO = 0, 1   # slots of a worker's row of state
@@ -179,7 +179,7 @@ class TwoDomainSolve:
                     w = other
                     if self.state[me, SOLO] == 0:
                         self.state[me, SOLO] = 1
-                        ti.atomic_add(self.sync[STOLEN], 1)
+                        ti.atomic_add(self.sync[TAKE_OVERS], 1)
                 elif self.state[me, SOLO]:        # the other worker claimed it: it rejoined
                     self.state[me, SOLO] = 0
         return w
@@ -415,6 +415,14 @@ class TwoDomainSolve:
         return self.partial[0, slot] + self.partial[1, slot]
 
     @ti.func
+    def after_iterations(self, deflated) -> ti.i32:
+        """The phase after the last check of the iterations: the deflated solution's recovery, or the end."""
+        out = END
+        if deflated:
+            out = DEF_RESIDUAL
+        return out
+
+    @ti.func
     def part(self, q, k) -> ti.types.vector(2, ti.i32):
         """[lo, hi) of part k of a share's rows (``rows``): 0 the domain's, 1 the separator's."""
         out = ti.Vector([q[0], q[1]])
@@ -428,7 +436,6 @@ class TwoDomainSolve:
         A serial phase is share 0; share 1 of it does nothing. Each pass appears once (on the rows of one part, or
         summed over both in a loop whose count is read from memory, so that LLVM does not copy its body), which
         keeps the kernel's compile time down."""
-        deflate = ti.static(self.s.deflate)
         q = self.rows(w)
         on_separator = phase == START or phase == FORWARD_SEPARATOR or phase == BACKWARD_SEPARATOR or \
             phase == PRODUCT_SEPARATOR
@@ -443,7 +450,7 @@ class TwoDomainSolve:
         if phase == FORWARD_DOMAINS or phase == FORWARD_SEPARATOR:
             self.forward(one[0], one[1])
         if phase == BACKWARD_SEPARATOR or phase == BACKWARD_DOMAINS:   # BACKWARD_SEPARATOR: an iteration's first
-            if ti.static(deflate):
+            if ti.static(self.s.deflate):
                 if deflated and phase == BACKWARD_SEPARATOR:
                     self.s.deflation.clear_worker(w)
             self.backward_direction(w, one[0], one[1], beta, deflated)
@@ -465,7 +472,7 @@ class TwoDomainSolve:
                     sums += self.update(r[0], r[1], alpha)
                 elif phase == CHECK or phase == FINAL_CHECK:   # |b - A x|^2 = |(P + L) r^|^2
                     sums[0] += self.lower_norm(r[0], r[1])
-                elif ti.static(deflate):
+                elif ti.static(self.s.deflate):
                     if phase == DEF_START:           # DEF1: r~ = P r = r - W E^-1 Z^T r
                         sums[1] += self.deflate_rows(r[0], r[1])
                     elif phase == DEF_RESIDUAL:      # x = x~ + Z E^-1 Z^T (b - A x~)
@@ -485,7 +492,7 @@ class TwoDomainSolve:
                 self.partial[w, 7] = sums[0]
             elif phase == DEF_START:
                 self.partial[w, 1] = sums[1]
-        if ti.static(deflate):                       # the serial steps (share 0)
+        if ti.static(self.s.deflate):                # the serial steps (share 0)
             if w == 0:
                 if phase == DEF_SETUP:
                     m = self.ps.num_ordered[None]
@@ -581,8 +588,7 @@ class TwoDomainSolve:
                 elif phase == PRODUCT_SEPARATOR:
                     alpha = rz / self.combined(4)
                 elif phase == UPDATE or phase == CHECK:
-                    converged = 0
-                    nxt = BACKWARD_SEPARATOR
+                    nxt = BACKWARD_SEPARATOR          # the next iteration, unless
                     if phase == UPDATE:
                         rz_new = self.combined(5)
                         hh = self.combined(6)
@@ -593,21 +599,16 @@ class TwoDomainSolve:
                         rr = self.combined(7)
                         checks += 1
                         if rr <= tol2 * bb:
-                            converged = 1
+                            nxt = self.after_iterations(deflated)
                         else:
                             ratio2 = rr / hh
-                    if converged:
-                        nxt = END
-                        if deflated:
-                            nxt = DEF_RESIDUAL
-                    elif nxt == BACKWARD_SEPARATOR:
+                    if nxt == BACKWARD_SEPARATOR:
                         beta = rz_new / rz
                         rz = rz_new
                         k += 1
                 elif phase == FINAL_CHECK:
                     rr = self.combined(7)
-                    if deflated == 0:
-                        nxt = END
+                    nxt = self.after_iterations(deflated)
                 phase = nxt
         if self.is_off(me, two) == 0:                # both workers hold the same values: the same bits
             if two:
@@ -620,8 +621,8 @@ class TwoDomainSolve:
             self.s.scalars[2] = ti.cast(checks, float)
 
     @ti.kernel
-    def _run(self, tol: float, max_it: ti.i32, warm: ti.i32, two: ti.i32, spin_limit: ti.i32,
-             grace: ti.i32, window: ti.i32, patience: ti.i32, hold: ti.types.vector(3, ti.i32)) -> ti.types.vector(5, float):
+    def _run(self, tol: float, max_it: ti.i32, warm: ti.i32, two: ti.i32, spin_limit: ti.i32, grace: ti.i32,
+             window: ti.i32, patience: ti.i32, hold: ti.types.vector(3, ti.i32)) -> ti.types.vector(5, float):
         """The whole solve, on two workers (``two`` = 1) or on one (0: worker 0 does both shares in turn); returns
         [iterations, residual, true-residual checks, aborted, take-overs (times a worker took the other's shares)]. One
         compiled body with one call of ``solve`` serves both, so both do the same operations in the same order: the
@@ -642,7 +643,7 @@ class TwoDomainSolve:
         self.sync[VERSION] = 0
         self.sync[CLAIMED] = 0
         self.sync[CLAIMED + 16] = 0
-        self.sync[STOLEN] = 0
+        self.sync[TAKE_OVERS] = 0
         for w in ti.static(range(2)):
             self.state[w, OFF] = 0
             self.state[w, SOLO] = 0
@@ -652,7 +653,7 @@ class TwoDomainSolve:
                 if two != 0 or me == 0:
                     self.solve(me, two, tol, max_it, warm)
         return ti.Vector([self.s.scalars[0], self.s.scalars[1], self.s.scalars[2],
-                          ti.cast(self.sync[ABORT], float), ti.cast(self.sync[STOLEN], float)])
+                          ti.cast(self.sync[ABORT], float), ti.cast(self.sync[TAKE_OVERS], float)])
 
     def run(self, tol: float, max_it: int, warm: int, two: int):
         return self._run(tol, max_it, warm, two, self.spin_limit, self.grace, self.window, self.patience,
