@@ -50,7 +50,10 @@ class ParticleSystem:
         self.box_hi = np.asarray(box_hi, float)
         self.grid_shape = tuple(int(math.ceil((h - l) / search_radius)) for l, h in zip(self.box_lo, self.box_hi))
         self.num_cells = int(np.prod(self.grid_shape))
-        self.cell_offsets = [tuple(int(v) - 1 for v in o) for o in np.ndindex(*([3] * dim))]  # 3^d neighbour cells
+        # search cells are flattened with the last axis fastest (y in 2D), so the 3 cells of a neighbour column
+        # are one run of cell_particles: the list build scans 3^(d-1) runs, not 3^d cells, in the same order
+        self.cell_stride = [int(np.prod(self.grid_shape[d + 1:])) for d in range(dim)]
+        self.column_offsets = [tuple(int(v) - 1 for v in o) for o in np.ndindex(*([3] * (dim - 1)))]
         # lattice nodes inside the search disk, with room for 80 % compression
         nodes = math.pi * (search_radius / l0) ** 2 if dim == 2 else 4 / 3 * math.pi * (search_radius / l0) ** 3
         self.max_neighbours = int(1.8 * nodes) + 8
@@ -114,6 +117,15 @@ class ParticleSystem:
 
     @ti.func
     def flat(self, c):
+        """Search cell c as a cell number, the last axis fastest (``cell_stride``)."""
+        k = c[0]
+        for d in ti.static(range(1, self.dim)):
+            k = k * self.grid_shape[d] + c[d]
+        return k
+
+    @ti.func
+    def flat_x_fastest(self, c):
+        """Search cell c as a cell number, x fastest: the order ``reorder_fluid`` sorts the liquid into."""
         k = c[self.dim - 1]
         for d in ti.static(range(self.dim - 1)):
             k = k * self.grid_shape[self.dim - 2 - d] + c[self.dim - 2 - d]
@@ -171,11 +183,19 @@ class ParticleSystem:
             cnt = 0
             if self.cell_of[i] >= 0:
                 ci = self.cell_index(self.pos[i])
-                for off in ti.static(self.cell_offsets):
-                    cj = ci + ti.Vector(off)
-                    if self.inside_grid(cj):
-                        k = self.flat(cj)
-                        for q in range(self.cell_start[k], self.cell_start[k + 1]):
+                last = ti.static(self.dim - 1)
+                lo = ti.max(ci[last] - 1, 0)                         # the column's cells inside the grid
+                hi = ti.min(ci[last] + 1, self.grid_shape[last] - 1)
+                for off in ti.static(self.column_offsets):           # 3^(d-1) columns, in np.ndindex order
+                    inside = True
+                    k = 0
+                    for d in ti.static(range(last)):
+                        c = ci[d] + off[d]
+                        if c < 0 or c >= self.grid_shape[d]:
+                            inside = False
+                        k += c * self.cell_stride[d]
+                    if inside:
+                        for q in range(self.cell_start[k + lo], self.cell_start[k + hi + 1]):
                             j = self.cell_particles[q]
                             if j != i and (self.pos[j] - self.pos[i]).norm_sqr() < self.search_radius ** 2:
                                 if cnt < self.max_neighbours:
@@ -331,7 +351,7 @@ class ParticleSystem:
                 if self.type[i] != GHOST:
                     c = self.cell_index(self.pos[i])
                     if self.inside_grid(c):
-                        k = self.flat(c)
+                        k = self.flat_x_fastest(c)
             self.reorder_key[i] = k
         # within a cell the current index order is kept (deterministic)
         self.sort_by_key(self.reorder_key, self.num_cells + 1, self.reorder_count, self.reorder_start,

@@ -457,11 +457,9 @@ class PCGSolver:
         for t in range(self.colours[colour][2]):
             rem = t
             k = 0
-            stride = 1
             for d in ti.static(range(dim)):   # t -> cell (2 t_d + parity_d), flattened as ParticleSystem.flat
-                k += (2 * (rem % half[d]) + par[d]) * stride
+                k += (2 * (rem % half[d]) + par[d]) * self.ps.cell_stride[d]
                 rem //= half[d]
-                stride *= self.ps.grid_shape[d]
             if done == 0.0:
                 a, b = self.ps.cell_start[k], self.ps.cell_start[k + 1]
                 for qq in range(b - a):
