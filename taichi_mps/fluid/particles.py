@@ -93,11 +93,20 @@ class ParticleSystem:
         self.particle_id = ti.field(ti.i32, n)   # index at generation; follows a particle through reorder_fluid
         self.reorder_range = 0   # reorder_fluid permutes slots [0, reorder_range) (enable_reorder)
 
-        self.pos.from_numpy(np.ascontiguousarray(positions))
-        self.type.from_numpy(np.ascontiguousarray(types.astype(np.int32)))
-        self.vel.fill(0.0)
-        self.pressure.fill(0.0)
-        self.particle_id.from_numpy(np.arange(n, dtype=np.int32))
+        fp = np.float64 if ti.lang.impl.current_cfg().default_fp == ti.f64 else np.float32
+        self._set_particles(np.ascontiguousarray(positions, fp), np.ascontiguousarray(types, np.int32))
+
+    @ti.kernel
+    def _set_particles(self, pos: ti.types.ndarray(), types: ti.types.ndarray()):
+        """Positions and types as generated, at rest and without pressure, ``particle_id`` the index (one kernel:
+        a ``from_numpy`` or ``fill`` per field compiles a kernel per field)."""
+        for i in range(self.n):
+            for d in ti.static(range(self.dim)):
+                self.pos[i][d] = pos[i, d]
+            self.type[i] = types[i]
+            self.vel[i] = ti.Vector.zero(float, self.dim)
+            self.pressure[i] = 0.0
+            self.particle_id[i] = i
 
     # ------------------------------------------------------------------------------------------
     @ti.func
@@ -372,9 +381,25 @@ class ParticleSystem:
             self._reorder()
 
     # ------------------------------------------------------------------------------------------
+    @ti.kernel
+    def _get_state(self, pos: ti.types.ndarray(), vel: ti.types.ndarray(), pressure: ti.types.ndarray(),
+                   types: ti.types.ndarray(), ids: ti.types.ndarray()):
+        """The particle state into numpy arrays in one kernel (a ``to_numpy`` per field compiles a kernel each)."""
+        for i in range(self.n):
+            for d in ti.static(range(self.dim)):
+                pos[i, d] = self.pos[i][d]
+                vel[i, d] = self.vel[i][d]
+            pressure[i] = self.pressure[i]
+            types[i] = self.type[i]
+            ids[i] = self.particle_id[i]
+
     def state_numpy(self) -> dict:
-        return {"pos": self.pos.to_numpy(), "vel": self.vel.to_numpy(), "pressure": self.pressure.to_numpy(),
-                "type": self.type.to_numpy(), "id": self.particle_id.to_numpy(), "lost": np.array(self.lost[None])}
+        fp = np.float64 if ti.lang.impl.current_cfg().default_fp == ti.f64 else np.float32
+        s = {"pos": np.empty((self.n, self.dim), fp), "vel": np.empty((self.n, self.dim), fp),
+             "pressure": np.empty(self.n, fp), "type": np.empty(self.n, np.int32), "id": np.empty(self.n, np.int32)}
+        self._get_state(s["pos"], s["vel"], s["pressure"], s["type"], s["id"])
+        s["lost"] = np.array(self.lost[None])
+        return s
 
     def load_state(self, s: dict):
         self.pos.from_numpy(s["pos"]); self.vel.from_numpy(s["vel"])

@@ -144,20 +144,31 @@ class DEM:
         self.ncell = self.nx * self.ny
 
         self._allocate()
-        self.pos.from_numpy(disks[:, :2].astype(self._np_fp()))
-        self.radius.from_numpy(r.astype(self._np_fp()))
-        self.mass.from_numpy(m.astype(self._np_fp()))
-        self.inertia.from_numpy((0.5 * m * r ** 2).astype(self._np_fp()))
         obs = np.array([[-BIG, 0.0, -BIG, H], [W, BIG, -BIG, H], [-BIG, BIG, -BIG, 0.0]]
                        + [[g.x, g.x + g.thickness, 0.0, g.height] for g in self.gates])
-        self.obs_rect.from_numpy(obs.astype(self._np_fp()))
         gpar = np.array([[g.start, g.speed if g.speed is not None else -1.0] for g in self.gates]
                         or [[0.0, -1.0]])
-        self.gate_par.from_numpy(gpar.astype(self._np_fp()))
+        fp = self._np_fp()
+        self._set_bodies(*(np.ascontiguousarray(a, fp) for a in (disks[:, :2], r, m, 0.5 * m * r ** 2, obs, gpar)))
         self.substeps_done = 0
         self.t = 0.0   # time reached by the last advance (places the gates for the diagnostics)
 
     # ------------------------------------------------------------------------------------------
+    @ti.kernel
+    def _set_bodies(self, pos: ti.types.ndarray(), radius: ti.types.ndarray(), mass: ti.types.ndarray(),
+                    inertia: ti.types.ndarray(), obs: ti.types.ndarray(), gpar: ti.types.ndarray()):
+        """The disks' positions, radii, masses and moments of inertia, the obstacle rectangles and the gate
+        motions, copied in one kernel (a ``from_numpy`` per field compiles a kernel per field)."""
+        for b in range(self.n):
+            self.pos[b] = ti.Vector([pos[b, 0], pos[b, 1]])
+            self.radius[b] = radius[b]
+            self.mass[b] = mass[b]
+            self.inertia[b] = inertia[b]
+        for k in range(self.n_obs):
+            self.obs_rect[k] = ti.Vector([obs[k, 0], obs[k, 1], obs[k, 2], obs[k, 3]])
+        for k in range(gpar.shape[0]):
+            self.gate_par[k] = ti.Vector([gpar[k, 0], gpar[k, 1]])
+
     def _np_fp(self):
         return np.float64 if ti.lang.impl.current_cfg().default_fp == ti.f64 else np.float32
 
