@@ -22,7 +22,7 @@ run: venv
 	$(BIN)/taichi-mps report $(OUT) -o $(OUT)/report
 
 test: venv
-	$(BIN)/python -m pytest -q -n 2 --dist loadfile
+	$(BIN)/python -m pytest -q -n 2 --dist loadfile --durations=15
 
 bench: venv
 	$(BIN)/python tools/bench.py
