@@ -8,6 +8,7 @@ os.environ.setdefault("TI_SKIP_VERSION_CHECK", "ON")  # the version check tries 
 import signal as _signal  # noqa: E402
 
 _sigint = _signal.getsignal(_signal.SIGINT)
+import numpy as np  # noqa: E402
 import taichi as ti  # noqa: E402
 
 from . import interrupt as _interrupt  # noqa: E402
@@ -52,6 +53,11 @@ def init_taichi(arch: str = "cpu", precision: str = "f64", threads: int | None =
     _current.clear()
     _current.update(want)
     return dict(want)
+
+
+def numpy_float():
+    """The numpy dtype of Taichi's default float (``backend.precision``) in the current runtime."""
+    return np.float64 if ti.lang.impl.current_cfg().default_fp == ti.f64 else np.float32
 
 
 def init_from_config(backend) -> dict:

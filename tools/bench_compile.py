@@ -15,19 +15,18 @@ versions in interleaved runs.
 import argparse
 import json
 import os
+import shutil
 import subprocess
 import sys
 import tempfile
 import time
+from collections import defaultdict
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
 def worker(cfg: dict) -> dict:
-    from collections import defaultdict
-
-    import taichi  # noqa: F401  (the kernel class below)
     from taichi.lang import kernel_impl
 
     import taichi_mps
@@ -79,7 +78,6 @@ def main():
         return
     cache = Path(tempfile.gettempdir()) / "taichi_mps_bench_compile_cache"
     if not args.warm and cache.exists():
-        import shutil
         shutil.rmtree(cache)
     cfg = {"case": str(Path(args.case).resolve()), "set": args.set, "steps": args.steps, "threads": args.threads,
            "fast": args.fast, "warm": args.warm}

@@ -21,6 +21,7 @@ import math
 import numpy as np
 import taichi as ti
 
+from ..backend import numpy_float
 from ..geometry import DUMMY, FLUID, GHOST, WALL  # noqa: F401  (re-exported for kernels)
 from ..sorting import parallel_counting_sort, scan_blocks
 
@@ -93,8 +94,7 @@ class ParticleSystem:
         self.particle_id = ti.field(ti.i32, n)   # index at generation; follows a particle through reorder_fluid
         self.reorder_range = 0   # reorder_fluid permutes slots [0, reorder_range) (enable_reorder)
 
-        fp = np.float64 if ti.lang.impl.current_cfg().default_fp == ti.f64 else np.float32
-        self._set_particles(np.ascontiguousarray(positions, fp), np.ascontiguousarray(types, np.int32))
+        self._set_particles(np.ascontiguousarray(positions, numpy_float()), np.ascontiguousarray(types, np.int32))
 
     @ti.kernel
     def _set_particles(self, pos: ti.types.ndarray(), types: ti.types.ndarray()):
@@ -127,9 +127,9 @@ class ParticleSystem:
     @ti.func
     def flat(self, c):
         """Search cell c as a cell number, the last axis fastest (``cell_stride``)."""
-        k = c[0]
-        for d in ti.static(range(1, self.dim)):
-            k = k * self.grid_shape[d] + c[d]
+        k = 0
+        for d in ti.static(range(self.dim)):
+            k += c[d] * self.cell_stride[d]
         return k
 
     @ti.func
@@ -394,7 +394,7 @@ class ParticleSystem:
             ids[i] = self.particle_id[i]
 
     def state_numpy(self) -> dict:
-        fp = np.float64 if ti.lang.impl.current_cfg().default_fp == ti.f64 else np.float32
+        fp = numpy_float()
         s = {"pos": np.empty((self.n, self.dim), fp), "vel": np.empty((self.n, self.dim), fp),
              "pressure": np.empty(self.n, fp), "type": np.empty(self.n, np.int32), "id": np.empty(self.n, np.int32)}
         self._get_state(s["pos"], s["vel"], s["pressure"], s["type"], s["id"])

@@ -30,6 +30,7 @@ import time
 import numpy as np
 import taichi as ti
 
+from ..backend import numpy_float
 from .deflation import BlockDeflation
 from .two_domain import KernelChoice, TwoDomainSolve
 
@@ -705,7 +706,7 @@ class AMGSolver:
         self.iterations = 0
         self.residual = 0.0
         self.setup_time = 0.0   # wall time in hierarchy builds [s] (benchmarks)
-        self.np_dtype = np.float64 if ti.lang.impl.get_runtime().default_fp == ti.f64 else np.float32
+        self.np_dtype = numpy_float()
         n = self.ps.n
         self.indptr = np.zeros(n + 1, np.int32)   # host CSR buffers, filled by _export every step
         self.indices = np.zeros(n * (self.ps.max_neighbours + 1), np.int32)

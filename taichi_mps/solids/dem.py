@@ -51,6 +51,7 @@ import numpy as np
 import taichi as ti
 
 from .gates import GateMotion, gate_kinematics
+from ..backend import numpy_float
 from ..geometry import expand_cylinders
 from ..sorting import parallel_counting_sort, scan_blocks
 
@@ -148,7 +149,7 @@ class DEM:
                        + [[g.x, g.x + g.thickness, 0.0, g.height] for g in self.gates])
         gpar = np.array([[g.start, g.speed if g.speed is not None else -1.0] for g in self.gates]
                         or [[0.0, -1.0]])
-        fp = self._np_fp()
+        fp = numpy_float()
         self._set_bodies(*(np.ascontiguousarray(a, fp) for a in (disks[:, :2], r, m, 0.5 * m * r ** 2, obs, gpar)))
         self.substeps_done = 0
         self.t = 0.0   # time reached by the last advance (places the gates for the diagnostics)
@@ -168,9 +169,6 @@ class DEM:
             self.obs_rect[k] = ti.Vector([obs[k, 0], obs[k, 1], obs[k, 2], obs[k, 3]])
         for k in range(gpar.shape[0]):
             self.gate_par[k] = ti.Vector([gpar[k, 0], gpar[k, 1]])
-
-    def _np_fp(self):
-        return np.float64 if ti.lang.impl.current_cfg().default_fp == ti.f64 else np.float32
 
     def _allocate(self):
         n, K = self.n, self.K
@@ -459,8 +457,8 @@ class DEM:
     def set_mass_properties(self, mass: np.ndarray, inertia: np.ndarray):
         """Coupling hook: per-body mass [kg/m] and moment of inertia [kg m^2/m] other than the uniform disk's
         (the two-fluid model gives each body the mass of its particle group)."""
-        self.mass.from_numpy(np.asarray(mass, self._np_fp()))
-        self.inertia.from_numpy(np.asarray(inertia, self._np_fp()))
+        self.mass.from_numpy(np.asarray(mass, numpy_float()))
+        self.inertia.from_numpy(np.asarray(inertia, numpy_float()))
 
     # ------------------------------------------------------------------------------------------
     # Public stepping interface
@@ -516,7 +514,7 @@ class DEM:
                 raise ValueError(f"DEM state {key!r}: expected shape ({n},), got {np.shape(d[key])}")
         if "radius" in d and not np.allclose(d["radius"], self.radius.to_numpy(), rtol=1e-6, atol=0.0):
             raise ValueError("DEM state: radii differ from the case (checkpoint of another case?)")
-        fp = self._np_fp()
+        fp = numpy_float()
         self.pos.from_numpy(np.stack([d["x"], d["y"]], 1).astype(fp))
         self.vel.from_numpy(np.stack([d["u"], d["v"]], 1).astype(fp))
         self.angle.from_numpy(np.asarray(d["angle"], fp))
