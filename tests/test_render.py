@@ -259,6 +259,40 @@ def test_no_vulkan_driver_subprocess(tmp_path):
     assert read_png(out).shape == (80, 120, 3)
 
 
+@pytest.mark.parametrize("had_ini", [False, True])
+def test_ggui_leaves_no_imgui_ini(tmp_path, had_ini):
+    """Dear ImGui writes imgui.ini into the working directory when GGUI's window goes (at exit here): a run
+    leaves only its frame there, and a user's own imgui.ini is not removed."""
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    code = (
+        "import numpy as np, sys\n"
+        "from taichi_mps.backend import init_taichi\n"
+        "init_taichi('cpu', 'f64', 2)\n"
+        "from taichi_mps.io.render import FrameRenderer\n"
+        "r = FrameRenderer((120, 80), (0.0, 1.5, 0.0, 1.0))\n"
+        "ok = r.render(sys.argv[1], np.array([[0.5, 0.5], [1.0, 0.2]]), np.array([0, 1]), np.array([1.0, 0.0]))\n"
+        "print('BACKEND', r.backend, ok)\n"
+    )
+    if had_ini:
+        (tmp_path / "imgui.ini").write_text("[Window][Mine]\n")
+    env = dict(os.environ, TI_SKIP_VERSION_CHECK="ON",
+               PYTHONPATH=os.pathsep.join([str(root), os.environ.get("PYTHONPATH", "")]))
+    res = subprocess.run([sys.executable, "-c", code, "f.png"], env=env, capture_output=True, text=True,
+                         timeout=120, cwd=tmp_path)
+    assert res.returncode == 0, res.stderr[-2000:]
+    line = [ln for ln in res.stdout.splitlines() if ln.startswith("BACKEND")][-1]
+    if line.split()[1] != "ggui":
+        pytest.skip(f"GGUI cannot start here ({line})")
+    assert line == "BACKEND ggui True"
+    names = sorted(p.name for p in tmp_path.iterdir())
+    assert names == (["f.png", "imgui.ini"] if had_ini else ["f.png"])
+
+
 # ---------------------------------------------------------------------------------------------
 # Annotated frames: colour bar, time stamp, axes, disks with a radius line, the view
 # ---------------------------------------------------------------------------------------------

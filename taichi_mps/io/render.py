@@ -23,9 +23,11 @@ draws, and kept across ``ti.init`` (it survives a re-initialisation; the fields 
 """
 from __future__ import annotations
 
+import atexit
 import contextlib
 import logging
 import math
+import os
 from typing import Optional, Sequence
 
 import numpy as np
@@ -82,7 +84,10 @@ def colormap(x: np.ndarray) -> np.ndarray:
     return ((1.0 - f) * _VIRIDIS[i] + f * _VIRIDIS[i + 1]).astype(np.float32)
 
 
-_SHARED: dict = {"window": None, "size": None}
+_SHARED: dict = {"window": None, "size": None, "ini": None}
+# Dear ImGui (inside GGUI) writes its window layout to ``imgui.ini`` in the working directory when the window is
+# destroyed, at exit if not before; a run must not leave that file behind in the user's directory.
+IMGUI_INI = "imgui.ini"
 
 
 def _shared_window(size: tuple[int, int], name: str):
@@ -93,6 +98,10 @@ def _shared_window(size: tuple[int, int], name: str):
     if win is not None and _SHARED["size"] == size:
         return win
     release_ggui()
+    if _SHARED["ini"] is None:   # the first window of the process: was there an imgui.ini of the user's?
+        ini = os.path.abspath(IMGUI_INI)
+        _SHARED["ini"] = (ini, os.path.exists(ini))
+        atexit.register(release_ggui)   # destroy it before Taichi's teardown would write the file
     with _quiet_taichi():
         win = ti.ui.Window(name, size, show_window=False, vsync=False)
     _SHARED["window"], _SHARED["size"] = win, size
@@ -100,12 +109,17 @@ def _shared_window(size: tuple[int, int], name: str):
 
 
 def release_ggui() -> None:
-    """Destroy the shared GGUI window (a later GGUI render makes a new one)."""
+    """Destroy the shared GGUI window (a later GGUI render makes a new one) and remove the ``imgui.ini`` that
+    destroying it wrote, unless the file was there before the process's first window."""
     win = _SHARED["window"]
     _SHARED["window"] = _SHARED["size"] = None
     if win is not None:
         with contextlib.suppress(Exception):
             win.destroy()
+        ini, existed = _SHARED["ini"]
+        if not existed:
+            with contextlib.suppress(OSError):
+                os.remove(ini)
 
 
 def _first_line(exc: BaseException) -> str:
