@@ -31,7 +31,7 @@ class ConfigError(Exception):
         super().__init__("invalid case:\n" + "\n".join([f"  - {e}" for e in shown] + tail))
 
 
-REORDER_EVERY = 0        # mps.reorder_every default: never (README "Performance": tools/bench_order.py)
+REORDER_EVERY = 0        # mps.reorder_every default: never (docs/performance.md, "Particle order": tools/bench_order.py)
 MAX_REPORTED = 50        # problems printed (all are kept in ConfigError.errors)
 MAX_UNKNOWN_KEYS = 10    # unknown keys reported per mapping
 
@@ -98,7 +98,7 @@ class PressureSolverConfig:
     #   blocks of this many l0 cells a side; 0: off; auto: 6 from 30k particles (DEFLATION_MIN_PARTICLES), else 0
     workers: Union[Literal["auto"], int] = "auto"   # pcg with mic on the CPU: 2 = two domains and a separator,
     #   solved on two cores (one when another process holds them: the same bits); 1 = one domain on one core;
-    #   auto: 2 from 6000 particles (TWO_DOMAIN_MIN_PARTICLES) when backend.threads is not 1, else 1
+    #   auto: 2 from 3000 particles (TWO_DOMAIN_MIN_PARTICLES) when backend.threads is not 1, else 1
 
 
 @dataclass(frozen=True)
