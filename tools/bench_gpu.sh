@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Fluid benchmark on a CUDA GPU (issue 8): tools/bench.py with backend.arch: cuda, next to the CPU run.
 #
-#   tools/bench_gpu.sh                    # sizes 9000 20000 80000, PCG (multicolour-SSOR PCG on the GPU, README "GPU.")
+#   tools/bench_gpu.sh                    # sizes 9000 20000 80000, PCG (multicolour-SSOR PCG on the GPU, docs/performance.md "GPU.")
 #   tools/bench_gpu.sh 9000 300000        # other sizes
 #   PYTHON=.venv/bin/python tools/bench_gpu.sh
 #

@@ -12,7 +12,7 @@ at construction (``parallel_sort``, a ``ti.static`` switch).
 
 ``reorder_fluid`` (every ``mps.reorder_every`` steps) sorts the liquid's slots into search-cell order, so that
 the passes in particle-index order read neighbours that sit near in memory; ``particle_id`` keeps each
-particle's index at generation (README "Performance", "Particle order": a shuffled order costs 2.4x the
+particle's index at generation (docs/performance.md, "Particle order": a shuffled order costs 2.4x the
 non-solve time of the cell order per step at 80k particles).
 """
 
