@@ -228,7 +228,10 @@ class ParticleSystem:
     def two_domain_key(self, k, s):
         """Place of order cell k (row-major, x fastest) in the two-domain order with split column s: a
         bijection of [0, num_order_cells) that lists domain 0 (columns < s), domain 1 (columns >= s + w), then
-        the separator, each row-major."""
+        the separator, each row by row from the floor up; inside a row domain 0 runs towards the separator (x
+        ascending) and domain 1 too (x descending), so that in both the separator, eliminated last, lies where the
+        rows still to come lie, as in the one-domain order (with domain 1 x-ascending: 39 instead of 34 PPE
+        iterations at 9k, 49 / 42 at 20k, 47 / 34 at 300k, deflated; the separator's own order does not matter)."""
         nx = self.order_shape[0]
         w = self.separator_width
         cx = k % nx
@@ -238,7 +241,7 @@ class ParticleSystem:
         if cx < s:
             key = rest * s + cx
         elif cx >= s + w:
-            key = s * rows + rest * (nx - s - w) + (cx - s - w)
+            key = s * rows + rest * (nx - s - w) + (nx - 1 - cx)
         else:
             key = (nx - w) * rows + rest * w + (cx - s)
         return key
