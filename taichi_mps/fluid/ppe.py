@@ -676,6 +676,8 @@ DEFLATION_BLOCK = 6
 # / 3.75-4.26 ms, 2.5k 4.88-6.49 / 4.07-6.39, 3.5k 7.10-8.05 / 5.84-6.08, 5k 10.7-11.3 / 6.3-7.7 (PPE iterations 22 /
 # 25, 25 / 29, 27 / 32, 29 / 34). The phases outside the solve run faster too (3.5k: neighbours 2.1-2.4 / 1.35-1.64
 # ms): with one worker the second core idles through the serial solve and is slow to start the next parallel loop.
+# With domain 1 swept towards the separator (particles.py two_domain_key), below the threshold still no gain: 1.5k
+# 3.16-3.42 / 3.28-3.63 ms, 2.5k 4.75-5.48 / 4.78-5.16 (22 / 23 and 25 / 26 iterations), 3 rounds.
 TWO_DOMAIN_MIN_PARTICLES = 3_000
 
 
