@@ -228,8 +228,8 @@ def test_bad_arguments():
         r.render("/nonexistent/x.png", np.zeros((3, 2)), np.zeros(2, int))
 
 
-def test_no_vulkan_driver_subprocess(tmp_path):
-    """A machine without a Vulkan driver: GGUI cannot start, the ti.GUI fallback draws the frame."""
+def render_in_subprocess(cwd, out: str, **env_extra):
+    """One frame drawn by a fresh Python process in ``cwd`` (to ``out``); returns (backend, ok, stderr)."""
     import os
     import subprocess
     import sys
@@ -245,17 +245,23 @@ def test_no_vulkan_driver_subprocess(tmp_path):
         "ok = r.render(sys.argv[1], np.array([[0.5, 0.5], [1.0, 0.2]]), np.array([0, 1]), np.array([1.0, 0.0]))\n"
         "print('BACKEND', r.backend, ok)\n"
     )
-    env = dict(os.environ, VK_ICD_FILENAMES=str(tmp_path / "no_such_icd.json"), TI_SKIP_VERSION_CHECK="ON",
+    env = dict(os.environ, TI_SKIP_VERSION_CHECK="ON", **env_extra,
                PYTHONPATH=os.pathsep.join([str(root), os.environ.get("PYTHONPATH", "")]))
-    out = tmp_path / "f.png"
-    res = subprocess.run([sys.executable, "-c", code, str(out)], env=env, capture_output=True, text=True,
-                         timeout=120, cwd=tmp_path)
+    res = subprocess.run([sys.executable, "-c", code, out], env=env, capture_output=True, text=True,
+                         timeout=120, cwd=cwd)
     assert res.returncode == 0, res.stderr[-2000:]
-    line = [ln for ln in res.stdout.splitlines() if ln.startswith("BACKEND")][-1]
-    if line.split()[1] == "ggui":
+    _, backend, ok = [ln for ln in res.stdout.splitlines() if ln.startswith("BACKEND")][-1].split()
+    return backend, ok == "True", res.stderr
+
+
+def test_no_vulkan_driver_subprocess(tmp_path):
+    """A machine without a Vulkan driver: GGUI cannot start, the ti.GUI fallback draws the frame."""
+    out = tmp_path / "f.png"
+    backend, ok, stderr = render_in_subprocess(tmp_path, str(out), VK_ICD_FILENAMES=str(tmp_path / "no_such_icd.json"))
+    if backend == "ggui":
         pytest.skip("this Vulkan loader ignores VK_ICD_FILENAMES")
-    assert line == "BACKEND gui True"
-    assert sum("taichi_mps" in ln or "frames:" in ln for ln in res.stderr.splitlines()) == 1
+    assert (backend, ok) == ("gui", True)
+    assert sum("taichi_mps" in ln or "frames:" in ln for ln in stderr.splitlines()) == 1
     assert read_png(out).shape == (80, 120, 3)
 
 
@@ -263,32 +269,12 @@ def test_no_vulkan_driver_subprocess(tmp_path):
 def test_ggui_leaves_no_imgui_ini(tmp_path, had_ini):
     """Dear ImGui writes imgui.ini into the working directory when GGUI's window goes (at exit here): a run
     leaves only its frame there, and a user's own imgui.ini is not removed."""
-    import os
-    import subprocess
-    import sys
-    from pathlib import Path
-
-    root = Path(__file__).resolve().parents[1]
-    code = (
-        "import numpy as np, sys\n"
-        "from taichi_mps.backend import init_taichi\n"
-        "init_taichi('cpu', 'f64', 2)\n"
-        "from taichi_mps.io.render import FrameRenderer\n"
-        "r = FrameRenderer((120, 80), (0.0, 1.5, 0.0, 1.0))\n"
-        "ok = r.render(sys.argv[1], np.array([[0.5, 0.5], [1.0, 0.2]]), np.array([0, 1]), np.array([1.0, 0.0]))\n"
-        "print('BACKEND', r.backend, ok)\n"
-    )
     if had_ini:
         (tmp_path / "imgui.ini").write_text("[Window][Mine]\n")
-    env = dict(os.environ, TI_SKIP_VERSION_CHECK="ON",
-               PYTHONPATH=os.pathsep.join([str(root), os.environ.get("PYTHONPATH", "")]))
-    res = subprocess.run([sys.executable, "-c", code, "f.png"], env=env, capture_output=True, text=True,
-                         timeout=120, cwd=tmp_path)
-    assert res.returncode == 0, res.stderr[-2000:]
-    line = [ln for ln in res.stdout.splitlines() if ln.startswith("BACKEND")][-1]
-    if line.split()[1] != "ggui":
-        pytest.skip(f"GGUI cannot start here ({line})")
-    assert line == "BACKEND ggui True"
+    backend, ok, _ = render_in_subprocess(tmp_path, "f.png")
+    if backend != "ggui":
+        pytest.skip(f"GGUI cannot start here (backend {backend})")
+    assert ok
     names = sorted(p.name for p in tmp_path.iterdir())
     assert names == (["f.png", "imgui.ini"] if had_ini else ["f.png"])
 
