@@ -7,8 +7,9 @@ os.environ.setdefault("TI_SKIP_VERSION_CHECK", "ON")  # the version check tries 
 
 import signal as _signal  # noqa: E402
 
-_sigint = _signal.getsignal(_signal.SIGINT)
 import numpy as np  # noqa: E402
+
+_sigint = _signal.getsignal(_signal.SIGINT)   # the handler before Taichi's import replaces it
 import taichi as ti  # noqa: E402
 
 from . import interrupt as _interrupt  # noqa: E402

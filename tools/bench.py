@@ -309,6 +309,30 @@ def worker_coupled(cfg: dict) -> dict:
             "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
 
 
+def fluid_config(size: int, *, scheme: str, solver: str, steps: int, warmup: int, threads: int, tolerance: float,
+                 precision: str = "f64", repeat: int = 0, profile: bool = False, sets=(), gpu_paths: bool = False) -> dict:
+    """The configuration of one dam-break run (``worker``) at about ``size`` particles."""
+    return {"target": size, "spacing": spacing_for(size), "scheme": scheme, "solver": solver, "steps": steps,
+            "warmup": warmup, "threads": threads, "tolerance": tolerance, "precision": precision, "repeat": repeat,
+            "profile": profile, "set": list(sets), "gpu_paths": gpu_paths}
+
+
+def precision_config(size: int, *, rounds: int, threads: int, steps: int, warmup: int, tolerance_f64: float,
+                     tolerance_f32: float) -> dict:
+    """The configuration of one f64-against-f32 race (``worker_precision``) at about ``size`` particles."""
+    return {"spacing": spacing_for(size), "precisions": ["f64", "f32"], "rounds": rounds, "threads": threads,
+            "steps": steps, "warmup": warmup, "tolerance_f64": tolerance_f64, "tolerance_f32": tolerance_f32}
+
+
+def write_json(path, obj, announce: bool = True) -> None:
+    """``obj`` as indented JSON at ``path`` (its folder made first)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(obj, indent=2))
+    if announce:
+        print(f"wrote {path}")
+
+
 def run_config(cfg: dict) -> dict:
     out = subprocess.run([sys.executable, __file__, "--worker", json.dumps(cfg)], capture_output=True, text=True)
     for line in out.stdout.splitlines()[::-1]:
@@ -342,9 +366,15 @@ def two_core_share(r) -> str:
     return f"{r.get('two_core_solves', 0) / total:.0%}" if total else "?"
 
 
-def scaling_exponent(rows):
-    """Least-squares slope of log(ms/step) against log(N) per (scheme, solver)."""
+def fit_exponent(points) -> float:
+    """Least-squares slope k of log(ms/step) against log(N) over (N, ms/step) points: cost ~ N^k."""
     import numpy as np
+    n, t = np.array(points, dtype=float).T
+    return float(np.polyfit(np.log(n), np.log(t), 1)[0])
+
+
+def scaling_exponent(rows):
+    """fit_exponent per (scheme, solver, precision)."""
     out = {}
     def key(r):
         return r["scheme"], r["solver"], r.get("precision", "f64")
@@ -352,8 +382,7 @@ def scaling_exponent(rows):
     for k in sorted(keys):
         pts = [(r["particles"], r["ms_per_step"]) for r in rows if "error" not in r and key(r) == k]
         if len({p[0] for p in pts}) >= 2:
-            x, y = np.log([p[0] for p in pts]), np.log([p[1] for p in pts])
-            out["/".join(k)] = float(np.polyfit(x, y, 1)[0])
+            out["/".join(k)] = fit_exponent(pts)
     return out
 
 
@@ -392,14 +421,11 @@ def main():
         return
     if args.precision_race:
         for size in args.sizes:
-            cfg = {"spacing": spacing_for(size), "precisions": ["f64", "f32"], "rounds": args.repeat,
-                   "threads": args.threads, "steps": args.steps, "warmup": args.warmup,
-                   "tolerance_f64": args.tolerance, "tolerance_f32": args.tolerance_f32}
-            r = run_config(cfg)
+            r = run_config(precision_config(size, rounds=args.repeat, threads=args.threads, steps=args.steps,
+                                            warmup=args.warmup, tolerance_f64=args.tolerance,
+                                            tolerance_f32=args.tolerance_f32))
             print(json.dumps(r), flush=True)
-            out = Path(args.json).with_name(f"bench_precision_{size}.json")
-            out.parent.mkdir(parents=True, exist_ok=True)
-            out.write_text(json.dumps(r, indent=2))
+            write_json(Path(args.json).with_name(f"bench_precision_{size}.json"), r, announce=False)
         return
     if args.coupled:
         rows = []
@@ -417,10 +443,7 @@ def main():
                       f"{r['ms_per_step']:>8.2f} {r['particle_steps_per_s']:>10.0f} {r['fluid_ms']:>8.2f} "
                       f"{r['coupling_ms']:>8.2f} {r['dem_ms']:>7.2f} {100 * r['coupling_share_of_fluid_step']:>10.1f}% "
                       f"{r['dem_substeps_per_step']:>7.0f}", flush=True)
-        out = Path(args.json).with_name("bench_coupled.json")
-        out.parent.mkdir(parents=True, exist_ok=True)
-        out.write_text(json.dumps({"rows": rows}, indent=2))
-        print(f"wrote {out}")
+        write_json(Path(args.json).with_name("bench_coupled.json"), {"rows": rows})
         return
     if args.dem:
         sys.path.insert(0, str(ROOT / "tools"))
@@ -432,18 +455,18 @@ def main():
         args.sizes, args.solvers = [5000, 9000], ["pcg"]
     rows = []
     for size in args.sizes:
-        spacing = spacing_for(size)
         for scheme in args.schemes:
             for solver in args.solvers:
                 if solver == "direct" and size > args.max_direct:
                     continue
                 for rep in range(args.repeat):
                     for precision in args.precisions:   # interleaved: f64, f32, f64, f32, ...
-                        cfg = {"target": size, "spacing": spacing, "scheme": scheme, "solver": solver,
-                               "steps": args.steps if solver != "direct" else max(5, args.steps // 5),
-                               "warmup": args.warmup if solver != "direct" else 5, "threads": args.threads,
-                               "tolerance": args.tolerance, "precision": precision, "repeat": rep,
-                               "profile": args.profile, "set": args.set, "gpu_paths": args.gpu_paths}
+                        direct = solver == "direct"
+                        cfg = fluid_config(size, scheme=scheme, solver=solver,
+                                           steps=max(5, args.steps // 5) if direct else args.steps,
+                                           warmup=5 if direct else args.warmup, threads=args.threads,
+                                           tolerance=args.tolerance, precision=precision, repeat=rep,
+                                           profile=args.profile, sets=args.set, gpu_paths=args.gpu_paths)
                         if not rows:
                             print(HEADER, flush=True)
                         r = run_config(cfg)
@@ -457,9 +480,7 @@ def main():
                                    for k, v in list(r["profile"].items())[:25]}, flush=True)
     exps = scaling_exponent(rows)
     print("cost per step ~ N^k:", {k: round(v, 2) for k, v in exps.items()})
-    Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.json).write_text(json.dumps({"rows": rows, "scaling_exponent": exps}, indent=2))
-    print(f"wrote {args.json}")
+    write_json(args.json, {"rows": rows, "scaling_exponent": exps})
 
 
 if __name__ == "__main__":

@@ -23,13 +23,13 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import statistics
 import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tools"))
+from bench import fit_exponent, fluid_config, precision_config, run_config, write_json  # noqa: E402
 
 THROUGHPUT = {9000: 800e3, 20000: 700e3, 80000: 500e3}   # particle-steps/s the issue asks for, by target size
 EXPONENT_SIZES = (5000, 9000, 20000, 80000, 300000)
@@ -40,89 +40,70 @@ MAX_COUPLING_SHARE = 0.25
 MODELS = ("two_fluid", "overlap_single", "overlap_mixed")
 
 
-def fit_exponent(points) -> float:
-    """Least-squares slope of log(ms/step) against log(N) over (N, ms/step) points."""
-    xs = [math.log(n) for n, _ in points]
-    ys = [math.log(t) for _, t in points]
-    mx, my = sum(xs) / len(xs), sum(ys) / len(ys)
-    sxx = sum((x - mx) ** 2 for x in xs)
-    return sum((x - mx) * (y - my) for x, y in zip(xs, ys)) / sxx
-
-
 def judge(best_ok: bool, median_ok: bool) -> str:
     return "met" if median_ok else ("in some rounds" if best_ok else "not met")
+
+
+def target_row(target: str, values, best, ok, fmt) -> dict:
+    """The row of one target over the rounds' ``values``: ``best`` picks the best round (max or min), ``ok`` says
+    whether a value meets the target, ``fmt`` writes a value."""
+    b, med = best(values), statistics.median(values)
+    return {"target": target, "best": fmt(b), "median": fmt(med), "verdict": judge(ok(b), ok(med))}
 
 
 def verdicts(res: dict) -> list[dict]:
     """One row per target from the measurements ``res`` (what ``measure`` returns): target, best, median and
     verdict. Pure: the table can be made again from a saved JSON."""
     rows = []
-    runs = res["runs"]   # {size: [row per round]} from tools/bench.py's worker
+    runs = {s: [r for r in rs if "error" not in r] for s, rs in res["runs"].items()}   # tools/bench.py's rows
     for size, goal in THROUGHPUT.items():
-        ok = [r for r in runs.get(str(size), []) if "error" not in r]
-        if not ok:
-            continue
-        rates = [r["particle_steps_per_s"] for r in ok]
-        n = ok[0]["particles"]
-        rows.append({"target": f"{goal / 1e3:.0f}k particle-steps/s at {n / 1e3:.1f}k",
-                     "best": f"{max(rates) / 1e3:.0f}k", "median": f"{statistics.median(rates) / 1e3:.0f}k",
-                     "verdict": judge(max(rates) >= goal, statistics.median(rates) >= goal)})
-    sizes = [s for s in EXPONENT_SIZES if any("error" not in r for r in runs.get(str(s), []))]
+        ok = runs.get(str(size), [])
+        if ok:
+            rows.append(target_row(f"{goal / 1e3:.0f}k particle-steps/s at {ok[0]['particles'] / 1e3:.1f}k",
+                                   [r["particle_steps_per_s"] for r in ok], max, lambda v, g=goal: v >= g,
+                                   lambda v: f"{v / 1e3:.0f}k"))
+    sizes = [s for s in EXPONENT_SIZES if runs.get(str(s))]
     if len(sizes) >= 2:
-        def pts(pick):
-            out = []
-            for s in sizes:
-                ms = [r["ms_per_step"] for r in runs[str(s)] if "error" not in r]
-                out.append((next(r["particles"] for r in runs[str(s)] if "error" not in r), pick(ms)))
-            return out
-        k_best, k_med = fit_exponent(pts(min)), fit_exponent(pts(statistics.median))
-        lo, hi = sizes[0], sizes[-1]
-        rows.append({"target": f"cost per step ~ N^k, k <= {MAX_EXPONENT} ({lo / 1e3:.0f}k-{hi / 1e3:.0f}k)",
+        def exponent(pick):
+            return fit_exponent([(runs[str(s)][0]["particles"], pick([r["ms_per_step"] for r in runs[str(s)]]))
+                                 for s in sizes])
+        k_best, k_med = exponent(min), exponent(statistics.median)
+        rows.append({"target": f"cost per step ~ N^k, k <= {MAX_EXPONENT} ({sizes[0] / 1e3:.0f}k-{sizes[-1] / 1e3:.0f}k)",
                      "best": f"k = {k_best:.2f} (fastest rounds)", "median": f"k = {k_med:.2f}",
                      "verdict": judge(k_best <= MAX_EXPONENT, k_med <= MAX_EXPONENT)})
     for size, race in res.get("precision", {}).items():
+        target = f"f32 >= {MIN_F32_SPEEDUP}x f64 at {int(size) / 1e3:.0f}k"
         if "error" in race:
-            rows.append({"target": f"f32 >= {MIN_F32_SPEEDUP}x f64 at {int(size) / 1e3:.0f}k", "best": "error",
-                         "median": str(race["error"]), "verdict": "not measured"})
+            rows.append({"target": target, "best": "error", "median": str(race["error"]), "verdict": "not measured"})
             continue
-        ratios = race["ratio_per_round"]
         its = race["ppe_iterations"]
-        rows.append({"target": f"f32 >= {MIN_F32_SPEEDUP}x f64 at {int(size) / 1e3:.0f}k (PPE to 1e-6; "
-                               f"{its['f64']:.0f} / {its['f32']:.0f} it.)",
-                     "best": f"{max(ratios):.2f}x", "median": f"{statistics.median(ratios):.2f}x",
-                     "verdict": judge(max(ratios) >= MIN_F32_SPEEDUP, statistics.median(ratios) >= MIN_F32_SPEEDUP)})
-    warm = [r for r in runs.get("9000", [])[1:] if "error" not in r]
-    if not warm:
-        rows.append({"target": f"start-up (build + first step) < {MAX_STARTUP_S:g} s, cache warm, 9k", "best": "-",
-                     "median": "-", "verdict": "not measured (needs --rounds 2 or more: the first round fills the cache)"})
+        rows.append(target_row(f"{target} (PPE to 1e-6; {its['f64']:.0f} / {its['f32']:.0f} it.)",
+                               race["ratio_per_round"], max, lambda v: v >= MIN_F32_SPEEDUP, lambda v: f"{v:.2f}x"))
+    target = f"start-up (build + first step) < {MAX_STARTUP_S:g} s, cache warm, 9k"
+    warm = [r for r in res["runs"].get("9000", [])[1:] if "error" not in r]   # after the round that fills the cache
+    if warm:
+        rows.append(target_row(target, [r["init_s"] + r["first_step_s"] for r in warm], min,
+                               lambda v: v < MAX_STARTUP_S, lambda v: f"{v:.2f} s"))
     else:
-        st = [r["init_s"] + r["first_step_s"] for r in warm]
-        rows.append({"target": f"start-up (build + first step) < {MAX_STARTUP_S:g} s, cache warm, 9k",
-                     "best": f"{min(st):.2f} s", "median": f"{statistics.median(st):.2f} s",
-                     "verdict": judge(min(st) < MAX_STARTUP_S, statistics.median(st) < MAX_STARTUP_S)})
+        rows.append({"target": target, "best": "-", "median": "-",
+                     "verdict": "not measured (needs --rounds 2 or more: the first round fills the cache)"})
     for model, rs in res.get("coupled", {}).items():
         ok = [r for r in rs if "error" not in r]
-        if not ok:
-            continue
-        share = [r["coupling_ms"] / r["ms_per_step"] for r in ok]
-        rows.append({"target": f"Zhang case, {model}: coupling <= {MAX_COUPLING_SHARE:.0%} of the step",
-                     "best": f"{min(share):.1%}", "median": f"{statistics.median(share):.1%}",
-                     "verdict": judge(min(share) <= MAX_COUPLING_SHARE, statistics.median(share) <= MAX_COUPLING_SHARE)})
+        if ok:
+            rows.append(target_row(f"Zhang case, {model}: coupling <= {MAX_COUPLING_SHARE:.0%} of the step",
+                                   [r["coupling_ms"] / r["ms_per_step"] for r in ok], min,
+                                   lambda v: v <= MAX_COUPLING_SHARE, lambda v: f"{v:.1%}"))
     return rows
 
 
 def measure(rounds: int, with_300k: bool, steps: int, warmup: int, log=print) -> dict:
-    from bench import run_config, spacing_for
-
     sizes = [s for s in EXPONENT_SIZES if with_300k or s < 300000]
     runs = {str(s): [] for s in sizes}
     for k in range(rounds):
         for s in sizes:
             big = s >= 150000
-            cfg = {"target": s, "spacing": spacing_for(s), "scheme": "cmps-hs", "solver": "pcg",
-                   "steps": 5 if big else steps, "warmup": 5 if big else warmup, "threads": 2, "tolerance": 1e-8,
-                   "precision": "f64", "repeat": k, "profile": False, "set": [], "gpu_paths": False}
-            r = run_config(cfg)
+            r = run_config(fluid_config(s, scheme="cmps-hs", solver="pcg", steps=5 if big else steps,
+                                        warmup=5 if big else warmup, threads=2, tolerance=1e-8, repeat=k))
             runs[str(s)].append(r)
             log(f"round {k + 1}/{rounds}  {s:>6}: " + (f"ERROR {r['error']}" if "error" in r else
                 f"{r['particles']} particles, {r['ms_per_step']:.2f} ms/step, {r['particle_steps_per_s'] / 1e3:.0f}k "
@@ -130,10 +111,9 @@ def measure(rounds: int, with_300k: bool, steps: int, warmup: int, log=print) ->
                 f"{r['first_step_s']:.2f} s"))
     precision = {}
     for s in (9000, 80000):
-        cfg = {"spacing": spacing_for(s), "precisions": ["f64", "f32"], "rounds": max(rounds, 2), "threads": 2,
-               "steps": 15 if s < 50000 else 6, "warmup": 10 if s < 50000 else 5,
-               "tolerance_f64": 1e-6, "tolerance_f32": 1e-6}
-        r = run_config(cfg)
+        small = s < 50000
+        r = run_config(precision_config(s, rounds=max(rounds, 2), threads=2, steps=15 if small else 6,
+                                        warmup=10 if small else 5, tolerance_f64=1e-6, tolerance_f32=1e-6))
         precision[str(s)] = r
         log(f"f64 / f32 at {s}: " + (f"ERROR {r['error']}" if "error" in r else
             ", ".join(f"{x:.2f}" for x in r["ratio_per_round"])))
@@ -173,10 +153,7 @@ def main():
     res["verdicts"] = rows
     print(table(rows))
     if not args.replot:
-        out = Path(args.json)
-        out.parent.mkdir(parents=True, exist_ok=True)
-        out.write_text(json.dumps(res, indent=2))
-        print(f"wrote {out}")
+        write_json(args.json, res)
 
 
 if __name__ == "__main__":

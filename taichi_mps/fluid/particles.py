@@ -230,8 +230,7 @@ class ParticleSystem:
         bijection of [0, num_order_cells) that lists domain 0 (columns < s), domain 1 (columns >= s + w), then
         the separator, each row by row from the floor up; inside a row domain 0 runs towards the separator (x
         ascending) and domain 1 too (x descending), so that in both the separator, eliminated last, lies where the
-        rows still to come lie, as in the one-domain order (with domain 1 x-ascending: 39 instead of 34 PPE
-        iterations at 9k, 49 / 42 at 20k, 47 / 34 at 300k, deflated; the separator's own order does not matter)."""
+        rows still to come lie, as in the one-domain order (the iterations this saves: two_domain.py)."""
         nx = self.order_shape[0]
         w = self.separator_width
         cx = k % nx
