@@ -472,9 +472,6 @@ def _check_case(case: CaseConfig, errors: list[str]):
         elif db != 0 and m.pressure_solver.preconditioner != "mic":
             errors.append("mps.pressure_solver.deflation_block: needs preconditioner mic (MIC(0) in Eisenstat's "
                           "form), not jacobi; use deflation_block 0 with jacobi")
-        elif db != 0 and case.backend.precision == "f32":
-            errors.append("mps.pressure_solver.deflation_block: runs in f64 only (in f32 the deflated iteration can "
-                          "stall: the dam break's first solve stopped at a residual of 1e-2); use 0 or auto with f32")
     if m.gradient_background != "none" and (m.gradient in ("standard", "consistent")
                                             or (m.gradient == "auto" and m.scheme == "standard")):
         errors.append(f"mps.gradient_background: '{m.gradient_background}' shifts the CMPS pair sum only "

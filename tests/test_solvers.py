@@ -180,32 +180,29 @@ def test_deflation_through_the_case_file_steps_like_the_plain_solver():
 
 
 def test_deflation_auto_and_bad_values():
-    """deflation_block: auto is off for small systems and in f32, DEFLATION_BLOCK from DEFLATION_MIN_PARTICLES;
-    1, 65, jacobi, a direct solver or f32 are refused with the key named."""
+    """deflation_block: auto is off for small systems, DEFLATION_BLOCK from DEFLATION_MIN_PARTICLES at either
+    precision; 1, 65, jacobi or a direct solver are refused with the key named; f32 is accepted."""
     from taichi_mps.fluid.ppe import DEFLATION_BLOCK, DEFLATION_MIN_PARTICLES, resolve_deflation_block
     cfg = case_from_dict(small_case()).mps.pressure_solver
     assert cfg.deflation_block == "auto"
     assert resolve_deflation_block(cfg, 600) == 0
     assert resolve_deflation_block(cfg, DEFLATION_MIN_PARTICLES) == DEFLATION_BLOCK > 0
-    assert resolve_deflation_block(cfg, DEFLATION_MIN_PARTICLES, "f32") == 0
-    for bad, precision in (({"deflation_block": 1}, "f64"), ({"deflation_block": 65}, "f64"),
-                           ({"deflation_block": 4, "preconditioner": "jacobi"}, "f64"),
-                           ({"deflation_block": 4, "method": "direct"}, "f64"), ({"deflation_block": 4}, "f32")):
-        data = small_case(pressure_solver=bad)
-        data["backend"] = {"precision": precision}
+    for bad in ({"deflation_block": 1}, {"deflation_block": 65}, {"deflation_block": 4, "preconditioner": "jacobi"},
+                {"deflation_block": 4, "method": "direct"}):
         with pytest.raises(ConfigError) as exc:
-            case_from_dict(data)
+            case_from_dict(small_case(pressure_solver=bad))
         assert "mps.pressure_solver.deflation_block" in str(exc.value), bad
+    data = small_case(pressure_solver={"deflation_block": 4})
+    data["backend"] = {"precision": "f32"}
+    assert case_from_dict(data).mps.pressure_solver.deflation_block == 4
 
 
-def test_deflated_solve_in_f32_keeps_its_gain():
-    """In f32 the coarse quantities (W = A Z, E, its factor, the coarse vectors) are kept in f64: W's entries are
-    block sums of Laplacian rows that nearly cancel, and with f32 ones (W != A Z) the deflated solve degrades or
-    stalls (measured on this dam break, 9k particles after 5 steps, to 1e-6 from the warm start: 31 iterations
-    against 24 undeflated; at 20k it did not converge in 2000). With f64 ones it needs 15: the test asks for
-    fewer than 0.8 x the undeflated count, and the reported residual within the tolerance. (The case file refuses
-    deflation in f32 and auto leaves it off there: from the lattice start, blocks of 4 at l0 = 4 mm, it stalled at
-    a residual of 1e-2; this test keeps the solver class honest when it is built directly.)"""
+def test_f32_solver_reaches_1e8_and_deflates():
+    """With backend.precision f32 the matrix and the MIC(0) diagonal are f32 but the solver's vectors and sums are
+    f64 (wide.py), so its residual |b - A x| / |b| (A, b the f32 system) goes below 1e-8, where all-f32 vectors
+    bottomed out near 1e-6, and deflation keeps its gain: on this dam break (9k particles, after 5 steps, warm
+    start) 31 iterations plain and 21 deflated on blocks of 4. The test asks for both solves within 1e-8 and for
+    the deflated one in fewer than 0.8 x the plain count."""
     from pathlib import Path
 
     from taichi_mps.config import load_case
@@ -216,8 +213,7 @@ def test_deflated_solve_in_f32_keeps_its_gain():
     try:
         case = load_case(Path(__file__).resolve().parents[1] / "cases" / "dam_break.yaml",
                          ["domain.particle_spacing=0.00249", "backend.precision=f32",
-                          "mps.pressure_solver.tolerance=1e-6", "mps.pressure_solver.deflation_block=0",
-                          "output.vtu=false", "output.frames.enabled=false"])
+                          "mps.pressure_solver.deflation_block=0", "output.vtu=false", "output.frames.enabled=false"])
         sim = Simulation(case)
         for _ in range(5):
             sim.step()
@@ -228,15 +224,43 @@ def test_deflated_solve_in_f32_keeps_its_gain():
             p0 = sim.ps.pressure.to_numpy()
             for block in (0, 4):
                 sim.ps.pressure.from_numpy(p0)
-                solver = PCGSolver(sim.fluid, 1e-6, 500, warm_start=True, deflation_block=block)
+                solver = PCGSolver(sim.fluid, 1e-8, 500, warm_start=True, deflation_block=block)
                 its[block] = solver.solve()
             sim.ps.pressure.from_numpy(p0)
             return orig()
         sim.solver.solve = wrapped
         sim.step()
         (it_p, res_p), (it_d, res_d) = its[0], its[4]
-        assert res_p <= 1e-6 and res_d <= 1e-6
+        assert res_p <= 1e-8 and res_d <= 1e-8, (res_p, res_d)
         assert it_d < 0.8 * it_p, (it_d, it_p)
+    finally:
+        init_taichi("cpu", "f64", 2)
+
+
+def test_f32_deflated_dam_break_converges_at_every_step():
+    """The run that made f32 deflation unsafe: the dam break at 20k particles in f32, deflated on blocks of 6, PPE
+    to 1e-6. With f32 vectors and sums its solve at step 81 bottomed out at 1.2e-6, went on to 2000 iterations
+    with a growing residual and the run diverged (step 224 failed the same way once the sums were f64, until the
+    vectors were too). Now every one of 90 solves converges, in 18-27 iterations; the test allows 40."""
+    from pathlib import Path
+
+    from taichi_mps.config import load_case
+    from taichi_mps.simulation import Simulation
+
+    init_taichi("cpu", "f32", 2)
+    try:
+        case = load_case(Path(__file__).resolve().parents[1] / "cases" / "dam_break.yaml",
+                         ["domain.particle_spacing=0.001596", "backend.precision=f32",
+                          "mps.pressure_solver.tolerance=1e-6", "mps.pressure_solver.deflation_block=6",
+                          "output.vtu=false", "output.frames.enabled=false"])
+        sim = Simulation(case)
+        assert sim.solver.deflate
+        worst = []
+        for _ in range(90):
+            sim.step()
+            worst.append((sim.solver.iterations, sim.solver.residual))
+        assert max(it for it, _ in worst) <= 40, worst
+        assert max(res for _, res in worst) <= 1e-6, worst
     finally:
         init_taichi("cpu", "f64", 2)
 

@@ -1,13 +1,13 @@
 #!/usr/bin/env python3
 """Accuracy cost of f32 (issue 8): the still column of taichi_mps.validation.still_column in f64 and f32.
 
-    python tools/bench_precision.py                  # f64 to 1e-8, f64 to 1e-6, f32 to 1e-6 (~1 min)
+    python tools/bench_precision.py                  # f64 and f32, each to 1e-8 and to 1e-6 (~2 min)
     python tools/bench_precision.py --T 3 --widths 0.08 0.1
 
 Column H = 0.1 m, l0 = 5 mm, CMPS-HS, floor row sampled every step over [1 s, T]: the time mean of
 p / (rho g (H - y)) (hydrostatic error = mean - 1), its spatial scatter along the floor (pressure noise) and the
-spurious kinetic energy [J/m]. f32 cannot converge the PPE to 1e-8, so it runs to 1e-6, next to f64 at 1e-6
-(the precision alone) and f64 at 1e-8 (the default). Prints a table and writes JSON (--json).
+spurious kinetic energy [J/m]. Each precision runs to 1e-8 (the default) and to 1e-6: in f32 the solver's vectors and
+sums are f64 (taichi_mps/fluid/wide.py), so it converges to 1e-8 too. Prints a table and writes JSON (--json).
 """
 from __future__ import annotations
 
@@ -43,7 +43,7 @@ def main():
     rows = []
     print(f"{'prec':>4} {'tol':>6} {'width':>6} {'p/p_hyd - 1':>11} {'noise':>7} {'kinetic':>9} {'PPE it':>6} {'unconv':>6}")
     for w in args.widths:
-        for prec, tol in (("f64", 1e-8), ("f64", 1e-6), ("f32", 1e-6)):
+        for prec, tol in (("f64", 1e-8), ("f64", 1e-6), ("f32", 1e-8), ("f32", 1e-6)):
             r = column(prec, tol, w, args.T, args.threads)
             rows.append(r)
             print(f"{prec:>4} {tol:>6.0e} {w:>6.3f} {r['hydrostatic_error']:>11.4f} {r['noise']:>7.4f} "

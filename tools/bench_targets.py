@@ -11,7 +11,8 @@ own process through ``tools/bench.py``'s workers, so the figures are the ones ``
 * throughput at 9k, 20k and 80k particles and the cost exponent k of ms/step ~ N^k over 5k-300k: ``--rounds``
   rounds, the sizes interleaved inside each round (the machine's speed drifts; every size sees every period);
 * f32 against f64: ``tools/bench.py --precision-race`` at 9k and 80k (alternating f64 / f32 blocks in one
-  process, both to 1e-6, since f32 cannot reach 1e-8), the ratio f64 / f32 of each round;
+  process, both to 1e-8: f32 keeps its solver vectors in f64, taichi_mps/fluid/wide.py), the ratio f64 / f32 of
+  each round;
 * start-up: building the Simulation and the first step (``init_s`` + ``first_step_s``) at 9k in the rounds after
   the first, when the offline cache is warm;
 * the coupled Zhang case (cases/dam_break_cylinders.yaml, each model): the coupling hooks' share of the step.
@@ -35,6 +36,7 @@ THROUGHPUT = {9000: 800e3, 20000: 700e3, 80000: 500e3}   # particle-steps/s the 
 EXPONENT_SIZES = (5000, 9000, 20000, 80000, 300000)
 MAX_EXPONENT = 1.1
 MIN_F32_SPEEDUP = 1.5
+PRECISION_TOLERANCE = 1e-8   # the issue's PPE tolerance, at both precisions
 MAX_STARTUP_S = 5.0
 MAX_COUPLING_SHARE = 0.25
 MODELS = ("two_fluid", "overlap_single", "overlap_mixed")
@@ -77,7 +79,8 @@ def verdicts(res: dict) -> list[dict]:
             rows.append({"target": target, "best": "error", "median": str(race["error"]), "verdict": "not measured"})
             continue
         its = race["ppe_iterations"]
-        rows.append(target_row(f"{target} (PPE to 1e-6; {its['f64']:.0f} / {its['f32']:.0f} it.)",
+        tol = race.get("tolerance", 1e-6)   # runs saved before f32 could reach 1e-8 raced to 1e-6
+        rows.append(target_row(f"{target} (PPE to {tol:.0e}; {its['f64']:.0f} / {its['f32']:.0f} it.)",
                                race["ratio_per_round"], max, lambda v: v >= MIN_F32_SPEEDUP, lambda v: f"{v:.2f}x"))
     target = f"start-up (build + first step) < {MAX_STARTUP_S:g} s, cache warm, 9k"
     warm = [r for r in res["runs"].get("9000", [])[1:] if "error" not in r]   # after the round that fills the cache
@@ -113,7 +116,9 @@ def measure(rounds: int, with_300k: bool, steps: int, warmup: int, log=print) ->
     for s in (9000, 80000):
         small = s < 50000
         r = run_config(precision_config(s, rounds=max(rounds, 2), threads=2, steps=15 if small else 6,
-                                        warmup=10 if small else 5, tolerance_f64=1e-6, tolerance_f32=1e-6))
+                                        warmup=10 if small else 5, tolerance_f64=PRECISION_TOLERANCE,
+                                        tolerance_f32=PRECISION_TOLERANCE))
+        r["tolerance"] = PRECISION_TOLERANCE
         precision[str(s)] = r
         log(f"f64 / f32 at {s}: " + (f"ERROR {r['error']}" if "error" in r else
             ", ".join(f"{x:.2f}" for x in r["ratio_per_round"])))

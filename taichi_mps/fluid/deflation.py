@@ -245,17 +245,17 @@ class BlockDeflation:
 
     @ti.func
     def w_row_product(self, q):
-        """(W y)_q with y = g, in the solver's precision."""
+        """(W y)_q with y = g, in f64 (the solver's arithmetic, wide.py)."""
         s = ti.cast(0.0, ti.f64)
         for t in range(self.w_start[q], self.w_start[q + 1]):
             s += self.w_val[t] * self.g[self.w_block[t]]
-        return ti.cast(s, float)
+        return s
 
     @ti.func
     def z_row_product(self, q):
-        """(Z y)_q with y = g, in the solver's precision."""
+        """(Z y)_q with y = g, in f64."""
         s = ti.cast(0.0, ti.f64)
         c = self.block_of[q]
         if c >= 0:
             s = self.g[c]
-        return ti.cast(s, float)
+        return s

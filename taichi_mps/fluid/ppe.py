@@ -33,6 +33,7 @@ import taichi as ti
 from ..backend import numpy_float
 from .deflation import BlockDeflation
 from .two_domain import KernelChoice, TwoDomainSolve
+from .wide import wide, zero
 
 log = logging.getLogger(__name__)
 
@@ -77,10 +78,14 @@ class PCGSolver:
         self.max_iterations = int(max_iterations)
         self.warm_start = warm_start
         self.serial = serial
-        self.r = ti.field(float, n)
-        self.z = ti.field(float, n)
-        self.p = ti.field(float, n)
-        self.Ap = ti.field(float, n)
+        # the serial (CPU) path keeps its vectors in f64 at either precision: with backend.precision f32 only the
+        # matrix and the preconditioner are f32 (wide.py)
+        vec = ti.f64 if serial else float
+        self.narrow = ti.lang.impl.current_cfg().default_fp == ti.f32   # f32 matrix (backend.precision f32)
+        self.r = ti.field(vec, n)
+        self.z = ti.field(vec, n)
+        self.p = ti.field(vec, n)
+        self.Ap = ti.field(vec, n)
         self.scalars = ti.field(float, 6)   # rz, |b|^2, |r|^2, pAp, iterations, done (parallel variant)
         self.mic = preconditioner == "mic" and serial   # MIC(0) sweeps are sequential: serial path only
         self.sgs = preconditioner == "mic" and not serial   # its parallel counterpart: multicolour SGS
@@ -98,17 +103,17 @@ class PCGSolver:
             self.colours.append((par, half, int(np.prod(half))))
         if serial:
             nnz = n * self.ps.max_neighbours
-            self.x = ti.field(float, n)
-            self.b = ti.field(float, n)
+            self.x = ti.field(vec, n)
+            self.b = ti.field(vec, n)
             self.d = ti.field(float, n)        # A_qq
-            self.pdiag = ti.field(float, n)    # preconditioner diagonal
+            self.pdiag = ti.field(vec, n)      # preconditioner diagonal (f32 matrix: 1 / pinv, see factor_rows)
             self.pinv = ti.field(float, n)     # 1 / pdiag: a multiply, not a divide, on the sweeps' critical path
             self.upper_sum = ti.field(float, n)
             self.row_start = ti.field(ti.i32, n + 1)
             self.row_mid = ti.field(ti.i32, n)   # first entry after the diagonal
             self.row_end = ti.field(ti.i32, n)   # one past the row's last entry
             if self.eisenstat:
-                self.t = ti.field(float, n)      # (P + L^T)^-1 p^: the search direction in x
+                self.t = ti.field(vec, n)        # (P + L^T)^-1 p^: the search direction in x
             if self.deflate:
                 self.deflation = BlockDeflation(self.ps, deflation_block)
             self.col = ti.field(ti.i32, nnz)
@@ -169,16 +174,16 @@ class PCGSolver:
         for q in range(self.ps.num_ordered[None]):
             i = self.ps.order[q]
             if self.f.in_system[i]:
-                self.ps.pressure[i] = self.x[q]
+                self.ps.pressure[i] = ti.cast(self.x[q], float)
 
     @ti.func
     def matvec(self, x: ti.template(), y: ti.template(), m) -> float:
         """y = A x over the ordered rows; returns x . y."""
-        xy = 0.0
+        xy = zero()
         for q in range(m):
-            s = self.d[q] * x[q]
+            s = wide(self.d[q]) * x[q]
             for e in range(self.row_start[q], self.row_start[q + 1]):
-                s += self.val[e] * x[self.col[e]]
+                s += wide(self.val[e]) * x[self.col[e]]
             y[q] = s
             xy += x[q] * s
         return xy
@@ -188,21 +193,38 @@ class PCGSolver:
         """Modified incomplete Cholesky without fill, MIC(0): M = (D + L) D^-1 (D + L^T) with L the
         strict lower part of A (cell order) and d_q = A_qq - sum_{c<q} (A_qc/d_c)[A_qc + tau (U_c - A_qc)],
         U_c = sum_{k>c} A_ck: the tau term moves the dropped fill onto the diagonal (Gustafsson)."""
-        for q in range(m):
+        self.upper_sums(0, m)
+        self.factor_rows(0, m)
+
+    @ti.func
+    def upper_sums(self, lo, hi):
+        """U_q = sum_{c>q} A_qc on rows [lo, hi)."""
+        for q in range(lo, hi):
             u = 0.0
-            for e in range(self.row_mid[q], self.row_start[q + 1]):
+            for e in range(self.row_mid[q], self.row_end[q]):
                 u += self.val[e]
             self.upper_sum[q] = u
-        for q in range(m):
-            d = self.d[q]
+
+    @ti.func
+    def factor_rows(self, lo, hi):
+        """The MIC(0) diagonal d_q of rows [lo, hi), in order, in f64 arithmetic. With an f32 matrix, pdiag is
+        1 / pinv exactly (in f64) rather than d_q: Eisenstat's form multiplies by pinv in its sweeps and by pdiag
+        elsewhere, and with pdiag != 1 / pinv it solves (A + 2 (1 / pinv - pdiag)) x = b, a diagonal error of
+        ~1e-7 in f32 that the solution feels through the condition number."""
+        for q in range(lo, hi):
+            d = wide(self.d[q])
             for e in range(self.row_start[q], self.row_mid[q]):
                 a = self.val[e]
                 c = self.col[e]
-                d -= a * self.pinv[c] * (a + self.mic_tau * (self.upper_sum[c] - a))
+                d -= a * wide(self.pinv[c]) * (a + self.mic_tau * (self.upper_sum[c] - a))
             if d < 0.25 * self.d[q]:
                 d = self.d[q]
-            self.pdiag[q] = d
-            self.pinv[q] = 1.0 / d
+            pinv = ti.cast(1.0 / d, float)
+            self.pinv[q] = pinv
+            if ti.static(self.narrow):
+                self.pdiag[q] = 1.0 / wide(pinv)
+            else:
+                self.pdiag[q] = d
 
     @ti.func
     def precondition(self, m):
@@ -211,9 +233,9 @@ class PCGSolver:
             self.forward_solve(self.r, self.z, m)
             for qq in range(m):   # z = (P + L^T)^-1 P z
                 q = m - 1 - qq
-                s = 0.0
+                s = zero()
                 for e in range(self.row_mid[q], self.row_start[q + 1]):
-                    s += self.val[e] * self.z[self.col[e]]
+                    s += wide(self.val[e]) * self.z[self.col[e]]
                 self.z[q] -= s * self.pinv[q]
         else:
             for q in range(m):
@@ -225,14 +247,17 @@ class PCGSolver:
         self.gather_ordered_system(warm)
         if ti.static(self.mic):
             self.factor_mic(m)
-        self.matvec(self.x, self.Ap, m)
-        bb = 0.0
-        rr = 0.0
-        for q in range(m):
-            self.r[q] = self.b[q] - self.Ap[q]
-            bb += self.b[q] * self.b[q]
-            rr += self.r[q] * self.r[q]
-        return ti.Vector([bb, rr])
+        bb = zero()
+        rr = zero()
+        for q in range(m):                     # r = b - A x, its row sum in f64 (wide.py)
+            s = wide(self.d[q]) * self.x[q]
+            for e in range(self.row_start[q], self.row_start[q + 1]):
+                s += wide(self.val[e]) * self.x[self.col[e]]
+            r = wide(self.b[q]) - s
+            self.r[q] = r
+            bb += wide(self.b[q]) * self.b[q]
+            rr += r * r
+        return ti.Vector([bb, rr], ti.f64)
 
     @ti.kernel
     def _solve_serial(self, tol: float, max_it: ti.i32, warm: ti.i32) -> ti.types.vector(2, float):
@@ -246,14 +271,14 @@ class PCGSolver:
             it = 0
             if rr > tol * tol * bb and bb > 0.0:
                 self.precondition(m)
-                rz = 0.0
+                rz = zero()
                 for q in range(m):
                     self.p[q] = self.z[q]
                     rz += self.r[q] * self.z[q]
                 for k in range(max_it):
                     pAp = self.matvec(self.p, self.Ap, m)
                     alpha = rz / pAp
-                    rr = 0.0
+                    rr = zero()
                     for q in range(m):
                         self.x[q] += alpha * self.p[q]
                         self.r[q] -= alpha * self.Ap[q]
@@ -262,7 +287,7 @@ class PCGSolver:
                     if rr <= tol * tol * bb:
                         break
                     self.precondition(m)
-                    rz_new = 0.0
+                    rz_new = zero()
                     for q in range(m):
                         rz_new += self.r[q] * self.z[q]
                     beta = rz_new / rz
@@ -272,7 +297,7 @@ class PCGSolver:
             self.scatter_solution()
             res = 0.0
             if bb > 0.0:
-                res = ti.sqrt(rr / bb)
+                res = ti.cast(ti.sqrt(rr / bb), float)
             self.scalars[0] = ti.cast(it, float)
             self.scalars[1] = res
         return ti.Vector([self.scalars[0], self.scalars[1]])
@@ -282,9 +307,9 @@ class PCGSolver:
     def forward_solve(self, rhs: ti.template(), out: ti.template(), m):
         """out = (P + L)^-1 rhs (P = pdiag, L the strict lower part of A); in place allowed."""
         for q in range(m):
-            y = rhs[q]
+            y = wide(rhs[q])
             for e in range(self.row_start[q], self.row_mid[q]):
-                y -= self.val[e] * out[self.col[e]]
+                y -= wide(self.val[e]) * out[self.col[e]]
             out[q] = y * self.pinv[q]
 
     @ti.func
@@ -292,19 +317,19 @@ class PCGSolver:
         """out = (P + L^T)^-1 rhs; in place allowed."""
         for qq in range(m):
             q = m - 1 - qq
-            y = rhs[q]
+            y = wide(rhs[q])
             for e in range(self.row_mid[q], self.row_start[q + 1]):
-                y -= self.val[e] * out[self.col[e]]
+                y -= wide(self.val[e]) * out[self.col[e]]
             out[q] = y * self.pinv[q]
 
     @ti.func
     def lower_product_norm(self, v: ti.template(), m) -> float:
         """|(P + L) v|^2: the true residual |b - A x|^2 from the split residual v = (P + L)^-1 (b - A x)."""
-        s = 0.0
+        s = zero()
         for q in range(m):
-            y = self.pdiag[q] * v[q]
+            y = wide(self.pdiag[q]) * v[q]
             for e in range(self.row_start[q], self.row_mid[q]):
-                y += self.val[e] * v[self.col[e]]
+                y += wide(self.val[e]) * v[self.col[e]]
             s += y * y
         return s
 
@@ -312,10 +337,11 @@ class PCGSolver:
     def deflate_residual(self, m) -> float:
         """r = P r = r - W E^-1 Z^T r (DEF1's start: Z^T r = 0 afterwards); returns |r|^2."""
         self.deflation.solve_restricted(self.r, m)
-        rr = 0.0
+        rr = zero()
         for q in range(m):
-            self.r[q] -= self.deflation.w_row_product(q)
-            rr += self.r[q] * self.r[q]
+            r = self.r[q] - self.deflation.w_row_product(q)
+            self.r[q] = r
+            rr += r * r
         return rr
 
     @ti.func
@@ -327,7 +353,7 @@ class PCGSolver:
             self.Ap[q] = self.b[q] - self.Ap[q]
         self.deflation.solve_restricted(self.Ap, m)
         for q in range(m):
-            self.x[q] += self.deflation.z_row_product(q)
+            self.x[q] = self.x[q] + self.deflation.z_row_product(q)
 
     @ti.kernel
     def _solve_eisenstat(self, tol: float, max_it: ti.i32, warm: ti.i32) -> ti.types.vector(3, float):
@@ -357,15 +383,15 @@ class PCGSolver:
                     if deflated:
                         rr = self.deflate_residual(m)
                 self.forward_solve(self.r, self.r, m)          # r^ = (P + L)^-1 r
-                rz = 0.0
-                hh = 0.0
+                rz = zero()
+                hh = zero()
                 for q in range(m):
                     self.z[q] = self.pdiag[q] * self.r[q]
                     self.p[q] = 0.0
-                    rz += self.r[q] * self.z[q]
-                    hh += self.r[q] * self.r[q]
+                    rz += wide(self.r[q]) * self.z[q]
+                    hh += wide(self.r[q]) * self.r[q]
                 ratio2 = rr / hh                                 # (|r| / |r^|)^2, updated at every check
-                beta = 0.0
+                beta = zero()
                 for k in range(max_it):
                     if ti.static(self.deflate):
                         if deflated:
@@ -374,9 +400,9 @@ class PCGSolver:
                         q = m - 1 - qq
                         pq_ = self.z[q] + beta * self.p[q]
                         self.p[q] = pq_
-                        y = pq_
+                        y = wide(pq_)
                         for e in range(self.row_mid[q], self.row_start[q + 1]):
-                            y -= self.val[e] * self.t[self.col[e]]
+                            y -= wide(self.val[e]) * self.t[self.col[e]]
                         self.t[q] = y * self.pinv[q]
                         if ti.static(self.deflate):              # g = W^T t as t is produced
                             if deflated:
@@ -384,25 +410,28 @@ class PCGSolver:
                     if ti.static(self.deflate):                  # y = E^-1 W^T t
                         if deflated:
                             self.deflation.solve_coarse()
-                    pq = 0.0
+                    pq = zero()
                     for q in range(m):                           # s = (P + L)^-1 (p^ + (D - 2P) t - W y), in Ap
-                        y = self.p[q] + (self.d[q] - 2.0 * self.pdiag[q]) * self.t[q]
+                        y = wide(self.p[q]) + (wide(self.d[q]) - 2.0 * wide(self.pdiag[q])) * self.t[q]
                         if ti.static(self.deflate):
                             if deflated:
                                 y -= self.deflation.w_row_product(q)
                         for e in range(self.row_start[q], self.row_mid[q]):
-                            y -= self.val[e] * self.Ap[self.col[e]]
-                        self.Ap[q] = y * self.pinv[q]
-                        pq += self.p[q] * (self.t[q] + self.Ap[q])
+                            y -= wide(self.val[e]) * self.Ap[self.col[e]]
+                        ap = y * self.pinv[q]
+                        self.Ap[q] = ap
+                        pq += wide(self.p[q]) * (wide(self.t[q]) + ap)
                     alpha = rz / pq
-                    rz_new = 0.0
-                    hh = 0.0
+                    rz_new = zero()
+                    hh = zero()
                     for q in range(m):                           # x += alpha t: t is the direction in x
-                        self.x[q] += alpha * self.t[q]
-                        self.r[q] -= alpha * (self.t[q] + self.Ap[q])
-                        self.z[q] = self.pdiag[q] * self.r[q]
-                        rz_new += self.r[q] * self.z[q]
-                        hh += self.r[q] * self.r[q]
+                        self.x[q] = self.x[q] + alpha * self.t[q]
+                        r = self.r[q] - alpha * (wide(self.t[q]) + self.Ap[q])
+                        self.r[q] = r
+                        z = self.pdiag[q] * r
+                        self.z[q] = z
+                        rz_new += wide(r) * z
+                        hh += wide(r) * r
                     it = k + 1
                     if ratio2 * hh <= tol * tol * bb:
                         rr = self.lower_product_norm(self.r, m)
@@ -421,7 +450,7 @@ class PCGSolver:
             self.scatter_solution()
             res = 0.0
             if bb > 0.0:
-                res = ti.sqrt(rr / bb)
+                res = ti.cast(ti.sqrt(rr / bb), float)
             self.scalars[0] = ti.cast(it, float)
             self.scalars[1] = res
             self.scalars[2] = ti.cast(checks, float)
@@ -846,16 +875,11 @@ def resolve_method(cfg) -> str:
     return "pcg" if cfg.method == "auto" else cfg.method
 
 
-def resolve_deflation_block(cfg, num_particles: int, precision: str = "f64") -> int:
-    """mps.pressure_solver.deflation_block with 'auto' resolved (see DEFLATION_MIN_PARTICLES); off in f32, where
-    the deflated iteration (DEF1) can stall: the dam break's first solve, from the lattice, stopped at a residual
-    of 1.1e-2 after 2000 iterations (undeflated: converged). Measured again with blocks of 6 (PPE to 1e-6): every
-    cold start fails, and warm-started solves converge in 18-25 iterations for ~200 steps at 9k and then fail
-    (7 of 40 solves at the iteration limit, the run diverged at step 249)."""
+def resolve_deflation_block(cfg, num_particles: int) -> int:
+    """mps.pressure_solver.deflation_block with 'auto' resolved (see DEFLATION_MIN_PARTICLES), at either
+    precision (f32 deflates since its solver vectors and sums are f64: wide.py)."""
     if cfg.deflation_block != "auto":
         return int(cfg.deflation_block)
-    if precision == "f32":
-        return 0
     return DEFLATION_BLOCK if num_particles >= DEFLATION_MIN_PARTICLES else 0   # PCGSolver: MIC(0) path only
 
 
@@ -884,7 +908,7 @@ def make_pressure_solver(fluid, cfg, arch: str = "cpu", parallel: bool | None = 
     else:
         solver = PCGSolver(fluid, cfg.tolerance, cfg.max_iterations, cfg.warm_start, serial=not parallel,
                            preconditioner=cfg.preconditioner, mic_tau=cfg.mic_tau,
-                           deflation_block=resolve_deflation_block(cfg, fluid.ps.n, precision),
+                           deflation_block=resolve_deflation_block(cfg, fluid.ps.n),
                            workers=resolve_workers(cfg, fluid.ps.n, parallel))
     solver.method = method
     return solver

@@ -53,6 +53,8 @@ import time
 import numpy as np
 import taichi as ti
 
+from .wide import wide, zero
+
 WORKER_STRIDE = 1024
 SPIN_LIMIT = 1 << 27
 GRACE_US = 20.0      # how long a worker waits for the other to claim its share before taking it over
@@ -85,7 +87,7 @@ class TwoDomainSolve:
         self.hooks = bool(hooks)
         self.hold = (0, 0, 0)
         self.sync = ti.field(ti.i32, 144)
-        self.snap = ti.field(float, 16)
+        self.snap = ti.field(ti.f64, 16)          # the solver's sums are f64 at either precision (wide.py)
         self.state = ti.field(ti.i32, (2, 32))   # per worker: OFF, SOLO; a worker's row is 128 bytes
         self.turns = ti.field(ti.i32, (2, 2))    # worker w's shares in its turns: (w, 1 - w), read from memory: with
         #                                          the share index computed (w = j on one core), LLVM specialised the
@@ -94,7 +96,7 @@ class TwoDomainSolve:
         per_us = self.spins_per_us()
         self.grace, self.window = max(1, int(GRACE_US * per_us)), max(1, int(WINDOW_US * per_us))
         self.patience = max(1, int(max(PATIENCE_US, PATIENCE_US_PER_ROW * solver.x.shape[0]) * per_us))
-        self.partial = ti.field(float, (2, 16))   # per-worker sums; a worker's row is 128 bytes
+        self.partial = ti.field(ti.f64, (2, 16))  # per-worker sums; a worker's row is 128 bytes
         if solver.deflate:
             solver.deflation.enable_workers()
 
@@ -235,41 +237,19 @@ class TwoDomainSolve:
 
     # row-range passes ---------------------------------------------------------------------------------
     @ti.func
-    def upper_sums(self, lo, hi):
-        for q in range(lo, hi):
-            u = 0.0
-            for e in range(self.s.row_mid[q], self.s.row_end[q]):
-                u += self.s.val[e]
-            self.s.upper_sum[q] = u
-
-    @ti.func
-    def factor(self, lo, hi):
-        """The MIC(0) diagonal of rows [lo, hi) (PCGSolver.factor_mic), in order."""
-        for q in range(lo, hi):
-            d = self.s.d[q]
-            for e in range(self.s.row_start[q], self.s.row_mid[q]):
-                a = self.s.val[e]
-                c = self.s.col[e]
-                d -= a * self.s.pinv[c] * (a + self.s.mic_tau * (self.s.upper_sum[c] - a))
-            if d < 0.25 * self.s.d[q]:
-                d = self.s.d[q]
-            self.s.pdiag[q] = d
-            self.s.pinv[q] = 1.0 / d
-
-    @ti.func
-    def residual(self, lo, hi) -> ti.types.vector(2, float):
+    def residual(self, lo, hi) -> ti.types.vector(2, ti.f64):
         """r = b - A x on rows [lo, hi); returns [sum b^2, sum r^2]."""
-        bb = 0.0
-        rr = 0.0
+        bb = zero()
+        rr = zero()
         for q in range(lo, hi):
-            y = self.s.d[q] * self.s.x[q]
+            y = wide(self.s.d[q]) * self.s.x[q]
             for e in range(self.s.row_start[q], self.s.row_end[q]):
-                y += self.s.val[e] * self.s.x[self.s.col[e]]
+                y += wide(self.s.val[e]) * self.s.x[self.s.col[e]]
             r = self.s.b[q] - y
             self.s.r[q] = r
             bb += self.s.b[q] * self.s.b[q]
             rr += r * r
-        return ti.Vector([bb, rr])
+        return ti.Vector([bb, rr], ti.f64)
 
     @ti.func
     def forward(self, lo, hi):
@@ -277,20 +257,20 @@ class TwoDomainSolve:
         for q in range(lo, hi):
             y = self.s.r[q]
             for e in range(self.s.row_start[q], self.s.row_mid[q]):
-                y -= self.s.val[e] * self.s.r[self.s.col[e]]
+                y -= wide(self.s.val[e]) * self.s.r[self.s.col[e]]
             self.s.r[q] = y * self.s.pinv[q]
 
     @ti.func
-    def split_start(self, lo, hi) -> ti.types.vector(2, float):
+    def split_start(self, lo, hi) -> ti.types.vector(2, ti.f64):
         """z = P r^, p^ = 0; returns [r^ . z, |r^|^2]."""
-        rz = 0.0
-        hh = 0.0
+        rz = zero()
+        hh = zero()
         for q in range(lo, hi):
             self.s.z[q] = self.s.pdiag[q] * self.s.r[q]
             self.s.p[q] = 0.0
             rz += self.s.r[q] * self.s.z[q]
             hh += self.s.r[q] * self.s.r[q]
-        return ti.Vector([rz, hh])
+        return ti.Vector([rz, hh], ti.f64)
 
     @ti.func
     def backward_direction(self, w, lo, hi, beta, deflated):
@@ -302,32 +282,32 @@ class TwoDomainSolve:
             self.s.p[q] = pq_
             y = pq_
             for e in range(self.s.row_mid[q], self.s.row_end[q]):
-                y -= self.s.val[e] * self.s.t[self.s.col[e]]
+                y -= wide(self.s.val[e]) * self.s.t[self.s.col[e]]
             self.s.t[q] = y * self.s.pinv[q]
             if ti.static(self.s.deflate):
                 if deflated:
                     self.s.deflation.restrict_w_row_worker(w, q, self.s.t[q])
 
     @ti.func
-    def forward_product(self, lo, hi, deflated) -> float:
+    def forward_product(self, lo, hi, deflated) -> ti.f64:
         """s = (P + L)^-1 (p^ + (D - 2P) t - W y) into Ap on rows [lo, hi); returns sum p^ . (t + s)."""
-        pq = 0.0
+        pq = zero()
         for q in range(lo, hi):
-            y = self.s.p[q] + (self.s.d[q] - 2.0 * self.s.pdiag[q]) * self.s.t[q]
+            y = self.s.p[q] + (wide(self.s.d[q]) - 2.0 * self.s.pdiag[q]) * self.s.t[q]
             if ti.static(self.s.deflate):
                 if deflated:
                     y -= self.s.deflation.w_row_product(q)
             for e in range(self.s.row_start[q], self.s.row_mid[q]):
-                y -= self.s.val[e] * self.s.Ap[self.s.col[e]]
+                y -= wide(self.s.val[e]) * self.s.Ap[self.s.col[e]]
             self.s.Ap[q] = y * self.s.pinv[q]
             pq += self.s.p[q] * (self.s.t[q] + self.s.Ap[q])
         return pq
 
     @ti.func
-    def update(self, lo, hi, alpha) -> ti.types.vector(2, float):
+    def update(self, lo, hi, alpha) -> ti.types.vector(2, ti.f64):
         """x += alpha t, r^ -= alpha (t + s), z = P r^; returns [r^ . z, |r^|^2]."""
-        rz = 0.0
-        hh = 0.0
+        rz = zero()
+        hh = zero()
         for q in range(lo, hi):
             self.s.x[q] = self.s.x[q] + alpha * self.s.t[q]
             r = self.s.r[q] - alpha * (self.s.t[q] + self.s.Ap[q])
@@ -336,23 +316,23 @@ class TwoDomainSolve:
             self.s.z[q] = z
             rz += r * z
             hh += r * r
-        return ti.Vector([rz, hh])
+        return ti.Vector([rz, hh], ti.f64)
 
     @ti.func
-    def lower_norm(self, lo, hi) -> float:
+    def lower_norm(self, lo, hi) -> ti.f64:
         """sum |((P + L) r^)_q|^2 over rows [lo, hi): the true residual's share."""
-        acc = 0.0
+        acc = zero()
         for q in range(lo, hi):
             y = self.s.pdiag[q] * self.s.r[q]
             for e in range(self.s.row_start[q], self.s.row_mid[q]):
-                y += self.s.val[e] * self.s.r[self.s.col[e]]
+                y += wide(self.s.val[e]) * self.s.r[self.s.col[e]]
             acc += y * y
         return acc
 
     @ti.func
-    def deflate_rows(self, lo, hi) -> float:
+    def deflate_rows(self, lo, hi) -> ti.f64:
         """r -= W y (y = E^-1 Z^T r) on rows [lo, hi); returns their sum r^2."""
-        rr = 0.0
+        rr = zero()
         for q in range(lo, hi):
             r = self.s.r[q] - self.s.deflation.w_row_product(q)
             self.s.r[q] = r
@@ -363,9 +343,9 @@ class TwoDomainSolve:
     def residual_into_ap(self, lo, hi):
         """Ap = b - A x on rows [lo, hi)."""
         for q in range(lo, hi):
-            y = self.s.d[q] * self.s.x[q]
+            y = wide(self.s.d[q]) * self.s.x[q]
             for e in range(self.s.row_start[q], self.s.row_end[q]):
-                y += self.s.val[e] * self.s.x[self.s.col[e]]
+                y += wide(self.s.val[e]) * self.s.x[self.s.col[e]]
             self.s.Ap[q] = self.s.b[q] - y
 
     @ti.func
@@ -415,7 +395,7 @@ class TwoDomainSolve:
         return out
 
     @ti.func
-    def combined(self, slot) -> float:
+    def combined(self, slot) -> ti.f64:
         return self.partial[0, slot] + self.partial[1, slot]
 
     @ti.func
@@ -448,9 +428,9 @@ class TwoDomainSolve:
             for k in range(self.sync[SHARES]):
                 r = self.part(q, k)
                 self.s.gather_rows(r[0], r[1], r[0] * self.ps.max_neighbours, warm)   # from the range's own entry
-                self.upper_sums(r[0], r[1])
+                self.s.upper_sums(r[0], r[1])
         if phase == GATHER or phase == START:        # MIC(0): the domain's diagonal, then the separator's
-            self.factor(one[0], one[1])
+            self.s.factor_rows(one[0], one[1])
         if phase == FORWARD_DOMAINS or phase == FORWARD_SEPARATOR:
             self.forward(one[0], one[1])
         if phase == BACKWARD_SEPARATOR or phase == BACKWARD_DOMAINS:   # BACKWARD_SEPARATOR: an iteration's first
@@ -459,13 +439,13 @@ class TwoDomainSolve:
                     self.s.deflation.clear_worker(w)
             self.backward_direction(w, one[0], one[1], beta, deflated)
         if (phase == BACKWARD_DOMAINS and deflated == 0) or phase == PRODUCT_DOMAINS or phase == PRODUCT_SEPARATOR:
-            base = 0.0                               # deflated: y between the sweeps, in phases of their own
+            base = zero()                            # deflated: y between the sweeps, in phases of their own
             if phase == PRODUCT_SEPARATOR:
                 base = self.partial[w, 4]
             self.partial[w, 4] = base + self.forward_product(one[0], one[1], deflated)
         if phase == START or phase == FORWARD_SEPARATOR or phase == UPDATE or phase == CHECK or \
                 phase == FINAL_CHECK or phase == DEF_START or phase == DEF_RESIDUAL or phase == DEF_RECOVER:
-            sums = ti.Vector([0.0, 0.0])             # passes over both parts, summed in part order
+            sums = ti.Vector([0.0, 0.0], ti.f64)     # passes over both parts, summed in part order
             for k in range(self.sync[SHARES]):
                 r = self.part(q, k)
                 if phase == START:                   # r = b - A x: [b^2, r^2]
@@ -520,14 +500,14 @@ class TwoDomainSolve:
         gen = 0
         phase = GATHER
         aborted = 0
-        bb = 0.0
-        rr = 0.0
-        rz = 0.0
-        rz_new = 0.0
-        hh = 0.0
-        ratio2 = 0.0
-        beta = 0.0
-        alpha = 0.0
+        bb = zero()
+        rr = zero()
+        rz = zero()
+        rz_new = zero()
+        hh = zero()
+        ratio2 = zero()
+        beta = zero()
+        alpha = zero()
         it = 0
         k = 0
         checks = 0
@@ -619,7 +599,7 @@ class TwoDomainSolve:
                 ti.atomic_max(self.sync[FINISHED], 1)
             res = 0.0
             if bb > 0.0:
-                res = ti.sqrt(rr / bb)
+                res = ti.cast(ti.sqrt(rr / bb), float)
             self.s.scalars[0] = ti.cast(it, float)
             self.s.scalars[1] = res
             self.s.scalars[2] = ti.cast(checks, float)
