@@ -15,7 +15,8 @@ gathers W y, a few slots per row and two triangular sweeps over the coarse rows.
 
 W, E, its factor and the coarse vectors are f64 at either precision: W's entries are block sums of Laplacian
 rows, which nearly cancel (a row sums to ~0 inside the liquid) and lose their digits in f32; with W != A Z the
-recovered x no longer has the deflated residual, and an f32 dam break at 40k particles diverged in 37 steps.
+recovered x no longer has the deflated residual, and an f32 dam break at 40k particles diverged in 37 steps. With an
+f32 matrix the solver's vectors and sums are f64 too (wide.py), so W E^-1 W^T t cancels without losing digits.
 """
 import math
 
