@@ -11,8 +11,8 @@
     python tools/bench.py --sizes 9000 --schemes cmps-hs --solvers pcg --gpu-paths --profile   # the GPU code
                                                # paths on this arch (Simulation gpu_paths, TAICHI_MPS_GPU_PATHS=1)
     python tools/bench.py --sizes 80000 --solvers pcg amg --schemes cmps-hs        # AMG against MIC(0)-PCG
-    python tools/bench.py --precisions f64 f32 --tolerance 1e-6 --repeat 2         # separate processes
-    python tools/bench.py --precision-race --sizes 9000 --repeat 6 --tolerance 1e-6   # f64/f32 in one process
+    python tools/bench.py --precisions f64 f32 --repeat 2                          # separate processes
+    python tools/bench.py --precision-race --sizes 9000 --repeat 6                 # f64/f32 in one process
 
 Every row also gives kernel launches per step (by kernel in the JSON; Python field reads such as
 ``field[None]`` go through Taichi's accessors and are not counted there), host reads per step (``host_reads``:
@@ -405,7 +405,8 @@ def main():
     ap.add_argument("--set", action="append", default=[], help="extra case override KEY=VALUE (repeatable)")
     ap.add_argument("--precision-race", action="store_true",
                     help="f64 against f32 in one process, --repeat rounds of alternating blocks")
-    ap.add_argument("--tolerance-f32", type=float, default=1e-6, help="PPE tolerance of the f32 blocks")
+    ap.add_argument("--tolerance-f32", type=float, default=None,
+                    help="PPE tolerance of the f32 blocks (default: --tolerance; f32 converges to 1e-8 too)")
     ap.add_argument("--quick", action="store_true", help="sizes 5000 and 9000, pcg only")
     ap.add_argument("--max-direct", type=int, default=20000, help="skip the direct solver above this size")
     ap.add_argument("--dem", action="store_true", help="run the DEM benchmark instead")
@@ -423,7 +424,7 @@ def main():
         for size in args.sizes:
             r = run_config(precision_config(size, rounds=args.repeat, threads=args.threads, steps=args.steps,
                                             warmup=args.warmup, tolerance_f64=args.tolerance,
-                                            tolerance_f32=args.tolerance_f32))
+                                            tolerance_f32=args.tolerance_f32 or args.tolerance))
             print(json.dumps(r), flush=True)
             write_json(Path(args.json).with_name(f"bench_precision_{size}.json"), r, announce=False)
         return

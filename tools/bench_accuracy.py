@@ -45,7 +45,7 @@ def main():
     ap.add_argument("--n", type=int, nargs="+", default=[10, 20, 40], help="a / l0")
     ap.add_argument("--schemes", nargs="+", default=["cmps-hs", "standard"])
     ap.add_argument("--tolerance", type=float, default=1e-8)
-    ap.add_argument("--precisions", nargs="+", default=["f64"], help="f64 and/or f32 (f32: use --tolerance 1e-6)")
+    ap.add_argument("--precisions", nargs="+", default=["f64"], help="f64 and/or f32")
     ap.add_argument("--mps", nargs="*", default=[], metavar="KEY=VALUE",
                     help="extra mps settings for every run (YAML values), e.g. gradient_background=smoothed")
     ap.add_argument("--threads", type=int, default=2)

@@ -1,4 +1,4 @@
-# f32 against f64 at one PPE tolerance (1e-6: f32 cannot reach 1e-8) on the floating disk
+# f32 against f64 at one PPE tolerance (1e-6, as when f32 could not reach 1e-8; now it can) on the floating disk
 # (cases/floating_cylinder.yaml, D = 1 cm, density ratio 0.5, 0.6 s, D/l0 = 6): the draft against Archimedes
 # (draft_error_R, heave_R) for two models x two precisions = 4 cases.
 #   python tools/sweep.py tools/sweep_precision.yaml --workers 1
