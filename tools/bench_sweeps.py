@@ -16,8 +16,9 @@ forward, each row's sum over its ~14 entries on that side. Variants:
                  one: what the same loads cost without the recurrence.
 
 Prints ns per row and sweep and writes JSON (``--json``). The sweeps load a column index, a value and a vector
-entry per matrix entry; f32 halves the value's bytes but not the loads, so where the rows fit the caches (9k)
-the variants cost the same, and the row-to-row recurrence adds ~20-30 % to what the loads cost alone.
+entry per matrix entry; f32 halves the value's bytes but not the loads. Measured on the 2-vCPU EPYC VM (9k / 80k):
+f64 12.3 / 14.0, f32 values 12.3 / 13.0, all f32 15.5 / 16.3, no recurrence 8.1 / 9.4 ns. So f32 gains little
+where the rows fit the caches, and the row-to-row recurrence adds about half to what the loads cost alone.
 """
 from __future__ import annotations
 
