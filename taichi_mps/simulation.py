@@ -188,8 +188,7 @@ class Simulation:
                               gradient_correction=m.gradient_correction, wall_pressure=m.wall_pressure,
                               surface_detection=self._surface_detection(),
                               gradient_background=m.gradient_background)
-        self.solver = make_pressure_solver(self.fluid, m.pressure_solver, case.backend.arch, parallel=self.gpu_paths,
-                                           precision=case.backend.precision)
+        self.solver = make_pressure_solver(self.fluid, m.pressure_solver, case.backend.arch, parallel=self.gpu_paths)
         if case.backend.arch != "cpu":
             from .backend import BackendError
             self.ps.build_neighbour_list()

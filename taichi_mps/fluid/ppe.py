@@ -894,7 +894,7 @@ def resolve_workers(cfg, num_particles: int, parallel: bool = False, threads: in
     return 2 if not parallel and threads >= 2 and num_particles >= TWO_DOMAIN_MIN_PARTICLES else 1
 
 
-def make_pressure_solver(fluid, cfg, arch: str = "cpu", parallel: bool | None = None, precision: str = "f64"):
+def make_pressure_solver(fluid, cfg, arch: str = "cpu", parallel: bool | None = None):
     """The solver of ``cfg.method`` ('auto' resolved); its ``method`` attribute names the one chosen.
     ``parallel``: the PCG's parallel (GPU) path; None = by arch (tests force it on the CPU)."""
     parallel = arch != "cpu" if parallel is None else parallel
