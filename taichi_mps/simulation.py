@@ -30,9 +30,10 @@ from .invariants import bodies_outside
 from .limits import VISCOUS_DT_FACTOR
 
 # Liquid depth in particle spacings above which the CMPS pair sum without a background gets a warning: the dam break
-# (cases/dam_break.yaml) held to 0.3 s at H/l0 = 73-117 and diverged at 146, 182 and 234 (README "Resolution of a
-# deep column").
-DEEP_COLUMN = 120
+# (cases/dam_break.yaml, tools/deep_column.py to 0.3 s) held at H/l0 = 73, 83 and 91 (3 runs each at 83 and 91),
+# diverged in some runs at 97 (1 of 2), 108 (1 of 2), 117 (1 of 3 there, and 3 of 6 runs of other step sequences)
+# and 122 (1 of 2), and in every run at 146, 182 and 234 (README "Resolution of a deep column").
+DEEP_COLUMN = 90
 
 log = logging.getLogger("taichi_mps")
 
@@ -224,11 +225,12 @@ class Simulation:
 
     def _warn_deep_column(self, l0: float):
         """One warning when the CMPS pair sum runs in a column deeper than DEEP_COLUMN l0 without the
-        background: the dam break diverged from H/l0 = 146 that way (README "Resolution of a deep column")."""
+        background: the dam break diverged that way in some runs from H/l0 = 97 and in every run from 146 (README
+        "Resolution of a deep column")."""
         if self.fluid.cmps_gradient and not self.fluid.bg_smoothed and self.fluid_top / l0 > DEEP_COLUMN:
-            log.warning("deep column: the liquid is %.0f l0 deep with the CMPS gradient; the dam break diverged from "
-                        "146 l0 (README \"Resolution of a deep column\"): set mps.gradient_background: smoothed "
-                        "(or mps.gradient: standard)", self.fluid_top / l0)
+            log.warning("deep column: the liquid is %.0f l0 deep with the CMPS gradient; the dam break diverged in "
+                        "some runs from 97 l0 and in every run from 146 l0 (README \"Resolution of a deep column\"): "
+                        "set mps.gradient_background: smoothed (or mps.gradient: standard)", self.fluid_top / l0)
 
     def _gradient(self) -> str:
         """mps.gradient, with 'auto' resolved to 'standard' in a coupled scene: the CMPS pair sum (p_i + p_j)
