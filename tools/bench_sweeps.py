@@ -81,6 +81,10 @@ int main(int argc, char **argv) {
         if (ns < best) best = ns;
     }
     printf("%.4f %g\n", best, check);
+    char path[4096]; snprintf(path, sizeof path, "%s/s_%s", dir, argv[3]);   /* the last forward sweep, for tests */
+    FILE *f = fopen(path, "wb");
+    for (int q = 0; q < m; q++) { double v = s[q]; fwrite(&v, 8, 1, f); }
+    fclose(f);
     return 0;
 }
 """
@@ -120,6 +124,8 @@ def write_system(system: dict, folder: Path) -> None:
 
 
 def time_variants(folder: Path, cc: str, reps: int) -> dict:
+    """ns per row and sweep of each variant (best of 5 timings of ``reps`` iterations); each variant's last forward
+    sweep s is left in ``folder / ("s_" + its file name)`` (f64)."""
     out = {}
     for name, (val, vec, acc, back, fwd) in VARIANTS.items():
         exe = folder / ("sweep_" + name.replace(" ", "_").replace(",", ""))
@@ -127,7 +133,7 @@ def time_variants(folder: Path, cc: str, reps: int) -> dict:
         src.write_text(C_SOURCE)
         subprocess.run([cc, "-O3", "-march=native", f"-DVAL={val}", f"-DVEC={vec}", f"-DSUM={acc}",
                         f"-DBACKWARD_SOURCE={back}", f"-DFORWARD_SOURCE={fwd}", "-o", str(exe), str(src)], check=True)
-        ns, _ = subprocess.run([str(exe), str(folder), str(reps)], check=True, capture_output=True,
+        ns, _ = subprocess.run([str(exe), str(folder), str(reps), exe.name], check=True, capture_output=True,
                                text=True).stdout.split()
         out[name] = float(ns)
     return out
