@@ -8,7 +8,7 @@ terms. On the 20k-particle dam break its split residual bottomed out at 1.2e-6, 
 81; the solve then ran on to 2000 iterations with a growing residual and the run diverged. With f64 sums alone it
 failed the same way at step 224, and with f64 vectors too every solve converged. Undeflated, f32 vectors held the
 solve near 1e-6 at best; now it converges to 1e-8 like f64. In f64 every cast here is a no-op and the bits are
-unchanged.
+unchanged. The parallel (GPU) PCG path keeps its vectors in the default precision.
 """
 import taichi as ti
 
