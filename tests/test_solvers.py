@@ -239,9 +239,9 @@ def test_f32_solver_reaches_1e8_and_deflates():
 
 def test_f32_deflated_dam_break_converges_at_every_step():
     """The run that made f32 deflation unsafe: the dam break at 20k particles in f32, deflated on blocks of 6, PPE
-    to 1e-6. With f32 vectors and sums its solve at step 81 bottomed out at 1.2e-6, went on to 2000 iterations
-    with a growing residual and the run diverged (step 224 failed the same way once the sums were f64, until the
-    vectors were too). Now every one of 90 solves converges, in 18-27 iterations; the test allows 40."""
+    to 1e-6. With f32 vectors and sums its solve at step 81 ran to 2000 iterations, ending at a residual of 8.9e-3,
+    and the run diverged. With f64 sums, step 224 bottomed out at 1.19e-6 and failed the same way, until the
+    vectors were f64 too. Now every one of 90 solves converges, in 18-27 iterations; the test allows 40."""
     from pathlib import Path
 
     from taichi_mps.config import load_case
