@@ -33,5 +33,5 @@ def test_c_sweeps_match_scipy(tmp_path):
     t = spsolve_triangular((upper + d).tocsr(), p, lower=False)
     s = spsolve_triangular((lower + d).tocsr(), p + t, lower=True)
     for name, rtol in (("f64", 1e-13), ("f32 values", 1e-6)):
-        got = np.fromfile(tmp_path / ("s_sweep_" + name.replace(" ", "_").replace(",", "")), np.float64)
+        got = np.fromfile(bs.sweep_output(tmp_path, name), np.float64)
         np.testing.assert_allclose(got, s, rtol=rtol, err_msg=name)

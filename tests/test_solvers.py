@@ -5,6 +5,9 @@ tests/test_mps.py::test_pcg_matches_direct_solver. The iterative solvers run to 
 1e-10; for this matrix (condition number ~1e3-1e4 at 20 x 20 rows) that bounds the pressure error near
 1e-7 of its maximum, the tolerance used, as for the PCG test.
 """
+import contextlib
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -197,24 +200,30 @@ def test_deflation_auto_and_bad_values():
     assert case_from_dict(data).mps.pressure_solver.deflation_block == 4
 
 
+@contextlib.contextmanager
+def dam_break_f32(*sets):
+    """The dam break of cases/dam_break.yaml in f32 with ``sets`` (no output), Taichi back in f64 afterwards."""
+    from taichi_mps.config import load_case
+    from taichi_mps.simulation import Simulation
+
+    init_taichi("cpu", "f32", 2)
+    try:
+        yield Simulation(load_case(Path(__file__).resolve().parents[1] / "cases" / "dam_break.yaml",
+                                   ["backend.precision=f32", "output.vtu=false", "output.frames.enabled=false",
+                                    *sets]))
+    finally:
+        init_taichi("cpu", "f64", 2)
+
+
 def test_f32_solver_reaches_1e8_and_deflates():
     """With backend.precision f32 the matrix and the MIC(0) diagonal are f32 but the solver's vectors and sums are
     f64 (wide.py), so its residual |b - A x| / |b| (A, b the f32 system) goes below 1e-8, where all-f32 vectors
     bottomed out near 1e-6, and deflation keeps its gain: on this dam break (9k particles, after 5 steps, warm
     start) 31 iterations plain and 21 deflated on blocks of 4. The test asks for both solves within 1e-8 and for
     the deflated one in fewer than 0.8 x the plain count."""
-    from pathlib import Path
-
-    from taichi_mps.config import load_case
     from taichi_mps.fluid.ppe import PCGSolver
-    from taichi_mps.simulation import Simulation
 
-    init_taichi("cpu", "f32", 2)
-    try:
-        case = load_case(Path(__file__).resolve().parents[1] / "cases" / "dam_break.yaml",
-                         ["domain.particle_spacing=0.00249", "backend.precision=f32",
-                          "mps.pressure_solver.deflation_block=0", "output.vtu=false", "output.frames.enabled=false"])
-        sim = Simulation(case)
+    with dam_break_f32("domain.particle_spacing=0.00249", "mps.pressure_solver.deflation_block=0") as sim:
         for _ in range(5):
             sim.step()
         its = {}
@@ -233,8 +242,6 @@ def test_f32_solver_reaches_1e8_and_deflates():
         (it_p, res_p), (it_d, res_d) = its[0], its[4]
         assert res_p <= 1e-8 and res_d <= 1e-8, (res_p, res_d)
         assert it_d < 0.8 * it_p, (it_d, it_p)
-    finally:
-        init_taichi("cpu", "f64", 2)
 
 
 def test_f32_deflated_dam_break_converges_at_every_step():
@@ -242,18 +249,8 @@ def test_f32_deflated_dam_break_converges_at_every_step():
     to 1e-6. With f32 vectors and sums its solve at step 81 ran to 2000 iterations, ending at a residual of 8.9e-3,
     and the run diverged. With f64 sums, step 224 bottomed out at 1.19e-6 and failed the same way, until the
     vectors were f64 too. Now every one of 90 solves converges, in 18-27 iterations; the test allows 40."""
-    from pathlib import Path
-
-    from taichi_mps.config import load_case
-    from taichi_mps.simulation import Simulation
-
-    init_taichi("cpu", "f32", 2)
-    try:
-        case = load_case(Path(__file__).resolve().parents[1] / "cases" / "dam_break.yaml",
-                         ["domain.particle_spacing=0.001596", "backend.precision=f32",
-                          "mps.pressure_solver.tolerance=1e-6", "mps.pressure_solver.deflation_block=6",
-                          "output.vtu=false", "output.frames.enabled=false"])
-        sim = Simulation(case)
+    with dam_break_f32("domain.particle_spacing=0.001596", "mps.pressure_solver.tolerance=1e-6",
+                       "mps.pressure_solver.deflation_block=6") as sim:
         assert sim.solver.deflate
         worst = []
         for _ in range(90):
@@ -261,8 +258,6 @@ def test_f32_deflated_dam_break_converges_at_every_step():
             worst.append((sim.solver.iterations, sim.solver.residual))
         assert max(it for it, _ in worst) <= 40, worst
         assert max(res for _, res in worst) <= 1e-6, worst
-    finally:
-        init_taichi("cpu", "f64", 2)
 
 
 def test_deflation_beyond_its_capacity_solves_undeflated():

@@ -123,12 +123,21 @@ def write_system(system: dict, folder: Path) -> None:
     system["diag"].astype(np.float64).tofile(folder / "diag")
 
 
+def executable(folder: Path, name: str) -> Path:
+    """The compiled program of variant ``name``; it leaves its last forward sweep s (f64) in ``sweep_output``."""
+    return folder / ("sweep_" + name.replace(" ", "_").replace(",", ""))
+
+
+def sweep_output(folder: Path, name: str) -> Path:
+    exe = executable(folder, name)
+    return exe.with_name("s_" + exe.name)
+
+
 def time_variants(folder: Path, cc: str, reps: int) -> dict:
-    """ns per row and sweep of each variant (best of 5 timings of ``reps`` iterations); each variant's last forward
-    sweep s is left in ``folder / ("s_" + its file name)`` (f64)."""
+    """ns per row and sweep of each variant (best of 5 timings of ``reps`` iterations)."""
     out = {}
     for name, (val, vec, acc, back, fwd) in VARIANTS.items():
-        exe = folder / ("sweep_" + name.replace(" ", "_").replace(",", ""))
+        exe = executable(folder, name)
         src = exe.with_suffix(".c")
         src.write_text(C_SOURCE)
         subprocess.run([cc, "-O3", "-march=native", f"-DVAL={val}", f"-DVEC={vec}", f"-DSUM={acc}",

@@ -177,13 +177,27 @@ class PCGSolver:
                 self.ps.pressure[i] = ti.cast(self.x[q], float)
 
     @ti.func
+    def row_product(self, q, v: ti.template()):
+        """(A v)_q in f64 (wide.py): the diagonal's term, then the row's entries in their order."""
+        s = wide(self.d[q]) * v[q]
+        for e in range(self.row_start[q], self.row_end[q]):
+            s += wide(self.val[e]) * v[self.col[e]]
+        return s
+
+    @ti.func
+    def lower_row_product(self, q, v: ti.template()):
+        """((P + L) v)_q in f64: the preconditioner diagonal's term, then the strict lower part's entries."""
+        s = self.pdiag[q] * v[q]
+        for e in range(self.row_start[q], self.row_mid[q]):
+            s += wide(self.val[e]) * v[self.col[e]]
+        return s
+
+    @ti.func
     def matvec(self, x: ti.template(), y: ti.template(), m) -> float:
         """y = A x over the ordered rows; returns x . y."""
         xy = zero()
         for q in range(m):
-            s = wide(self.d[q]) * x[q]
-            for e in range(self.row_start[q], self.row_start[q + 1]):
-                s += wide(self.val[e]) * x[self.col[e]]
+            s = self.row_product(q, x)
             y[q] = s
             xy += x[q] * s
         return xy
@@ -234,7 +248,7 @@ class PCGSolver:
             for qq in range(m):   # z = (P + L^T)^-1 P z
                 q = m - 1 - qq
                 s = zero()
-                for e in range(self.row_mid[q], self.row_start[q + 1]):
+                for e in range(self.row_mid[q], self.row_end[q]):
                     s += wide(self.val[e]) * self.z[self.col[e]]
                 self.z[q] -= s * self.pinv[q]
         else:
@@ -249,13 +263,10 @@ class PCGSolver:
             self.factor_mic(m)
         bb = zero()
         rr = zero()
-        for q in range(m):                     # r = b - A x, its row sum in f64 (wide.py)
-            s = wide(self.d[q]) * self.x[q]
-            for e in range(self.row_start[q], self.row_start[q + 1]):
-                s += wide(self.val[e]) * self.x[self.col[e]]
-            r = wide(self.b[q]) - s
+        for q in range(m):
+            r = self.b[q] - self.row_product(q, self.x)
             self.r[q] = r
-            bb += wide(self.b[q]) * self.b[q]
+            bb += self.b[q] * self.b[q]
             rr += r * r
         return ti.Vector([bb, rr], ti.f64)
 
@@ -304,32 +315,25 @@ class PCGSolver:
 
     # Eisenstat's form of MIC(0)-PCG ------------------------------------------------------------------
     @ti.func
-    def forward_solve(self, rhs: ti.template(), out: ti.template(), m):
-        """out = (P + L)^-1 rhs (P = pdiag, L the strict lower part of A); in place allowed."""
-        for q in range(m):
+    def forward_rows(self, rhs: ti.template(), out: ti.template(), lo, hi):
+        """out = (P + L)^-1 rhs on rows [lo, hi) (P = pdiag, L the strict lower part of A), in order; in place
+        allowed."""
+        for q in range(lo, hi):
             y = wide(rhs[q])
             for e in range(self.row_start[q], self.row_mid[q]):
                 y -= wide(self.val[e]) * out[self.col[e]]
             out[q] = y * self.pinv[q]
 
     @ti.func
-    def backward_solve(self, rhs: ti.template(), out: ti.template(), m):
-        """out = (P + L^T)^-1 rhs; in place allowed."""
-        for qq in range(m):
-            q = m - 1 - qq
-            y = wide(rhs[q])
-            for e in range(self.row_mid[q], self.row_start[q + 1]):
-                y -= wide(self.val[e]) * out[self.col[e]]
-            out[q] = y * self.pinv[q]
+    def forward_solve(self, rhs: ti.template(), out: ti.template(), m):
+        self.forward_rows(rhs, out, 0, m)
 
     @ti.func
     def lower_product_norm(self, v: ti.template(), m) -> float:
         """|(P + L) v|^2: the true residual |b - A x|^2 from the split residual v = (P + L)^-1 (b - A x)."""
         s = zero()
         for q in range(m):
-            y = wide(self.pdiag[q]) * v[q]
-            for e in range(self.row_start[q], self.row_mid[q]):
-                y += wide(self.val[e]) * v[self.col[e]]
+            y = self.lower_row_product(q, v)
             s += y * y
         return s
 
@@ -348,9 +352,8 @@ class PCGSolver:
     def deflation_recover(self, m):
         """x = x~ + Z E^-1 Z^T (b - A x~): the solution of A x = b from the deflated system's (its residual
         b - A x is the deflated residual P (b - A x~))."""
-        self.matvec(self.x, self.Ap, m)
         for q in range(m):
-            self.Ap[q] = self.b[q] - self.Ap[q]
+            self.Ap[q] = self.b[q] - self.row_product(q, self.x)
         self.deflation.solve_restricted(self.Ap, m)
         for q in range(m):
             self.x[q] = self.x[q] + self.deflation.z_row_product(q)
@@ -388,8 +391,8 @@ class PCGSolver:
                 for q in range(m):
                     self.z[q] = self.pdiag[q] * self.r[q]
                     self.p[q] = 0.0
-                    rz += wide(self.r[q]) * self.z[q]
-                    hh += wide(self.r[q]) * self.r[q]
+                    rz += self.r[q] * self.z[q]
+                    hh += self.r[q] * self.r[q]
                 ratio2 = rr / hh                                 # (|r| / |r^|)^2, updated at every check
                 beta = zero()
                 for k in range(max_it):
@@ -400,8 +403,8 @@ class PCGSolver:
                         q = m - 1 - qq
                         pq_ = self.z[q] + beta * self.p[q]
                         self.p[q] = pq_
-                        y = wide(pq_)
-                        for e in range(self.row_mid[q], self.row_start[q + 1]):
+                        y = pq_
+                        for e in range(self.row_mid[q], self.row_end[q]):
                             y -= wide(self.val[e]) * self.t[self.col[e]]
                         self.t[q] = y * self.pinv[q]
                         if ti.static(self.deflate):              # g = W^T t as t is produced
@@ -412,7 +415,7 @@ class PCGSolver:
                             self.deflation.solve_coarse()
                     pq = zero()
                     for q in range(m):                           # s = (P + L)^-1 (p^ + (D - 2P) t - W y), in Ap
-                        y = wide(self.p[q]) + (wide(self.d[q]) - 2.0 * wide(self.pdiag[q])) * self.t[q]
+                        y = self.p[q] + (wide(self.d[q]) - 2.0 * self.pdiag[q]) * self.t[q]
                         if ti.static(self.deflate):
                             if deflated:
                                 y -= self.deflation.w_row_product(q)
@@ -420,18 +423,18 @@ class PCGSolver:
                             y -= wide(self.val[e]) * self.Ap[self.col[e]]
                         ap = y * self.pinv[q]
                         self.Ap[q] = ap
-                        pq += wide(self.p[q]) * (wide(self.t[q]) + ap)
+                        pq += self.p[q] * (self.t[q] + ap)
                     alpha = rz / pq
                     rz_new = zero()
                     hh = zero()
                     for q in range(m):                           # x += alpha t: t is the direction in x
                         self.x[q] = self.x[q] + alpha * self.t[q]
-                        r = self.r[q] - alpha * (wide(self.t[q]) + self.Ap[q])
+                        r = self.r[q] - alpha * (self.t[q] + self.Ap[q])
                         self.r[q] = r
                         z = self.pdiag[q] * r
                         self.z[q] = z
-                        rz_new += wide(r) * z
-                        hh += wide(r) * r
+                        rz_new += r * z
+                        hh += r * r
                     it = k + 1
                     if ratio2 * hh <= tol * tol * bb:
                         rr = self.lower_product_norm(self.r, m)

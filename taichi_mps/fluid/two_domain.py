@@ -242,10 +242,7 @@ class TwoDomainSolve:
         bb = zero()
         rr = zero()
         for q in range(lo, hi):
-            y = wide(self.s.d[q]) * self.s.x[q]
-            for e in range(self.s.row_start[q], self.s.row_end[q]):
-                y += wide(self.s.val[e]) * self.s.x[self.s.col[e]]
-            r = self.s.b[q] - y
+            r = self.s.b[q] - self.s.row_product(q, self.s.x)
             self.s.r[q] = r
             bb += self.s.b[q] * self.s.b[q]
             rr += r * r
@@ -254,11 +251,7 @@ class TwoDomainSolve:
     @ti.func
     def forward(self, lo, hi):
         """r^ = (P + L)^-1 r on rows [lo, hi), in place."""
-        for q in range(lo, hi):
-            y = self.s.r[q]
-            for e in range(self.s.row_start[q], self.s.row_mid[q]):
-                y -= wide(self.s.val[e]) * self.s.r[self.s.col[e]]
-            self.s.r[q] = y * self.s.pinv[q]
+        self.s.forward_rows(self.s.r, self.s.r, lo, hi)
 
     @ti.func
     def split_start(self, lo, hi) -> ti.types.vector(2, ti.f64):
@@ -323,9 +316,7 @@ class TwoDomainSolve:
         """sum |((P + L) r^)_q|^2 over rows [lo, hi): the true residual's share."""
         acc = zero()
         for q in range(lo, hi):
-            y = self.s.pdiag[q] * self.s.r[q]
-            for e in range(self.s.row_start[q], self.s.row_mid[q]):
-                y += wide(self.s.val[e]) * self.s.r[self.s.col[e]]
+            y = self.s.lower_row_product(q, self.s.r)
             acc += y * y
         return acc
 
@@ -343,10 +334,7 @@ class TwoDomainSolve:
     def residual_into_ap(self, lo, hi):
         """Ap = b - A x on rows [lo, hi)."""
         for q in range(lo, hi):
-            y = wide(self.s.d[q]) * self.s.x[q]
-            for e in range(self.s.row_start[q], self.s.row_end[q]):
-                y += wide(self.s.val[e]) * self.s.x[self.s.col[e]]
-            self.s.Ap[q] = self.s.b[q] - y
+            self.s.Ap[q] = self.s.b[q] - self.s.row_product(q, self.s.x)
 
     @ti.func
     def recover(self, lo, hi):
