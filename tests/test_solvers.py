@@ -260,6 +260,63 @@ def test_f32_deflated_dam_break_converges_at_every_step():
         assert max(res for _, res in worst) <= 1e-6, worst
 
 
+def shallow_layer(**pressure_solver):
+    """Still layer 0.6 m wide, 0.05 m deep at l0 = 5 mm (120 x 10 liquid particles): 12x wider than deep, like the
+    dam break once the water has spread over the floor."""
+    return {"domain": {"tank": {"width": 0.6, "height": 0.1}, "particle_spacing": 0.005},
+            "fluid": {"blocks": [{"x": [0.0, 0.6], "y": [0.0, 0.05]}]},
+            "mps": {"pressure_solver": {"method": "pcg", "deflation_block": 0, **pressure_solver}},
+            "time": {"end": 2.0}}
+
+
+def test_deflation_numbers_the_blocks_across_the_narrow_way():
+    """E's Cholesky factor fills its envelopes, about one slab of blocks wide when the blocks are numbered slab by
+    slab. A column (60 l0 deep, 20 wide) is numbered row by row (the last axis slowest) and a shallow layer (10 l0
+    deep, 120 wide) column by column: there the envelopes are under a quarter of the grid's 33 blocks across
+    (mean 4.6 blocks measured; 24.5 numbered row by row, the same 21 iterations), and the deflated solve still
+    gives the sparse Cholesky pressure to 1e-7 relative in fewer iterations than the plain one (26)."""
+    from taichi_mps.fluid.ppe import DirectSolver, PCGSolver
+    from taichi_mps.simulation import Simulation
+
+    init_taichi("cpu", "f64", 2)
+    for case, axis in ((deep_column(tolerance=1e-10), 1), (shallow_layer(tolerance=1e-10), 0)):
+        sim = Simulation(case_from_dict(case))
+        sim.step()
+        plain = PCGSolver(sim.fluid, 1e-10, 2000, warm_start=False)
+        deflated = PCGSolver(sim.fluid, 1e-10, 2000, warm_start=False, deflation_block=4)
+        it_p, _ = plain.solve()
+        it_d, res_d = deflated.solve()
+        p_d = sim.ps.pressure.to_numpy()
+        d = deflated.deflation
+        assert d.ok[None] == 1 and d.slowest_axis[None] == axis
+        k = d.num_coarse[None]
+        envelope = np.arange(k) - d.first.to_numpy()[:k]
+        if axis == 0:
+            assert envelope.mean() < 0.25 * d.block_shape[0], envelope.mean()
+        assert res_d <= 1e-10 and it_d < it_p, (it_d, it_p)
+        DirectSolver(sim.fluid).solve()
+        ref = sim.ps.pressure.to_numpy()
+        assert np.abs(p_d - ref).max() < 1e-7 * np.abs(ref).max()
+
+
+def test_deflation_beyond_its_storage_solves_undeflated():
+    """Envelopes that do not fit the factor's storage (numbered either way) leave the solve undeflated: the same
+    iterations as the plain solver, to the tolerance."""
+    from taichi_mps.fluid.ppe import PCGSolver
+    from taichi_mps.simulation import Simulation
+
+    init_taichi("cpu", "f64", 2)
+    sim = Simulation(case_from_dict(shallow_layer(tolerance=1e-10)))
+    sim.step()
+    plain = PCGSolver(sim.fluid, 1e-10, 2000, warm_start=False)
+    small = PCGSolver(sim.fluid, 1e-10, 2000, warm_start=False, deflation_block=4)
+    small.deflation.storage = 10          # before the first solve compiles it
+    it_p, _ = plain.solve()
+    it_s, res_s = small.solve()
+    assert small.deflation.num_coarse[None] > 10 and small.deflation.ok[None] == 0
+    assert it_s == it_p and res_s <= 1e-10
+
+
 def test_deflation_beyond_its_capacity_solves_undeflated():
     """The coarse factor holds ``capacity`` blocks (sized for the liquid, not for the whole search grid with its
     splash room); a solve that finds more blocks in the system runs plain MIC(0)-PCG (same iterations as the

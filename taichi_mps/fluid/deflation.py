@@ -9,9 +9,16 @@ that x equals the deflated residual P (b - A x~), so the stopping test of the so
 
 Everything here is ``ti.func`` called from the PCG's kernels (fields are updated as ``a = a + v``, never ``a += v``,
 which Taichi makes atomic inside the two-worker kernel's parallel loop): the block map, W (a few slots per row),
-E in band storage and its Cholesky factor on the envelope of each row are rebuilt every solve (the matrix changes
-every step); per CG iteration the solver scatters W^T t into the coarse vector, solves with the factor and
-gathers W y, a few slots per row and two triangular sweeps over the coarse rows.
+E and its Cholesky factor on the envelope of each row (skyline storage) are rebuilt every solve (the matrix
+changes every step); per CG iteration the solver scatters W^T t into the coarse vector, solves with the factor
+and gathers W y, a few slots per row and two triangular sweeps over the coarse rows.
+
+The coarse solves run on one core, so their cost is the envelope's: numbered slab by slab, a block couples to
+the previous slab, and an envelope is about one slab of blocks wide. Each solve numbers the blocks along the
+axis whose slabs hold the fewest (``narrowest_numbering``): row by row for a water column, column by column once
+the water has spread over the floor. Numbered row by row, a layer 8x wider than deep at 80k particles had
+envelopes of 116 blocks (17 column by column), and at 300k the factor and coarse solves took 28 % of the
+pressure solve (235 blocks; 9 % column by column).
 
 W, E, its factor and the coarse vectors are f64 at either precision: W's entries are block sums of Laplacian
 rows, which nearly cancel (a row sums to ~0 inside the liquid) and lose their digits in f32; with W != A Z the
@@ -58,7 +65,15 @@ class BlockDeflation:
         self.capacity = min(self.num_blocks, int(1.5 * n / self.block ** dim) + perimeter + 16)
         self.coarse_of_key = ti.field(ti.i32, self.num_blocks)
         self.first = ti.field(ti.i32, self.capacity)        # first column of row c of E (its envelope)
-        self.factor = ti.field(ti.f64, (self.capacity, bw + 1))   # E, then its Cholesky factor: [c, c - b]
+        # E, then its Cholesky factor, in skyline storage: row c's envelope [first[c], c] from env_start[c]. Sized
+        # for the row-major numbering (axis 0 fastest), whose envelopes stay within the band of block keys
+        self.storage = self.capacity * (bw + 1)
+        self.factor = ti.field(ti.f64, self.storage)
+        self.env_start = ti.field(ti.i32, self.capacity + 1)
+        # occupied blocks per slab across each axis (the slabs of axis d from line_start[d]), to pick the numbering
+        self.line_start = [int(sum(self.block_shape[:d])) for d in range(dim)]
+        self.line_count = ti.field(ti.i32, int(sum(self.block_shape)))
+        self.slowest_axis = ti.field(ti.i32, ())            # the numbering's slowest axis, last solve
         self.g = ti.field(ti.f64, self.capacity)            # coarse right-hand side, then solution
         self.g_worker = None                                 # per-worker W^T t sums (two_domain.py)
         self.num_coarse = ti.field(ti.i32, ())
@@ -79,25 +94,74 @@ class BlockDeflation:
         return key
 
     @ti.func
-    def number_blocks(self, solver, m):
-        """block_of[q]: compact coarse index (ascending block key) of each row in the system, -1 for the
-        identity rows (free surface, dummies); returns the number of coarse unknowns."""
+    def key_at(self, t, slow):
+        """Block key (row-major, axis 0 fastest) of the t-th block when the blocks are listed with axis ``slow``
+        slowest and the others in order."""
+        rest = t
+        key = 0
+        stride = 1
+        for d in ti.static(range(self.dim)):
+            if d != slow:
+                key += (rest % self.block_shape[d]) * stride
+                rest = rest // self.block_shape[d]
+            stride *= self.block_shape[d]
+        stride = 1
+        for d in ti.static(range(self.dim)):
+            if d == slow:
+                key += rest * stride
+            stride *= self.block_shape[d]
+        return key
+
+    @ti.func
+    def mark_blocks(self, solver, m):
+        """coarse_of_key: 0 for the blocks holding a row in the system, -1 for the others; block_of[q]: the block
+        key of row q, -1 for the identity rows (free surface, dummies)."""
         for key in range(self.num_blocks):
             self.coarse_of_key[key] = -1
-        for q in range(m):                       # block_of holds the block key until the keys are numbered
+        for q in range(m):
             key = -1
             if solver.f.in_system[self.ps.order[q]]:
                 key = self.block_key(self.ps.order[q])
                 self.coarse_of_key[key] = 0
             self.block_of[q] = key
-        k = 0
+
+    @ti.func
+    def narrowest_numbering(self) -> ti.i32:
+        """The axis to number the blocks slowest along: the one whose slabs hold the fewest blocks (least sum of
+        squared counts). Numbered slab by slab, a block couples to the previous slab, so E's envelope is about
+        one slab wide and the Cholesky costs ~ sum of squared slab counts: for a water column the rows (the last
+        axis slowest), once the water spreads over the floor the columns (a layer 8x wider than deep at 80k
+        particles: envelopes of 116 blocks numbered by rows)."""
+        for j in range(self.line_count.shape[0]):
+            self.line_count[j] = 0
         for key in range(self.num_blocks):
             if self.coarse_of_key[key] == 0:
+                rest = key
+                for d in ti.static(range(self.dim)):
+                    j = self.line_start[d] + rest % self.block_shape[d]
+                    self.line_count[j] = self.line_count[j] + 1
+                    rest = rest // self.block_shape[d]
+        slow = self.dim - 1
+        best = ti.i64(1 << 62)
+        for d in ti.static(range(self.dim)):
+            cost = ti.cast(0, ti.i64)
+            for j in range(self.line_start[d], self.line_start[d] + self.block_shape[d]):
+                cost += ti.cast(self.line_count[j], ti.i64) * self.line_count[j]
+            if cost <= best:                     # ties: the last axis (row by row in 2D)
+                best = cost
+                slow = d
+        return slow
+
+    @ti.func
+    def number_blocks(self, slow):
+        """block_of[q]: compact coarse index of each row in the system (its block's place with axis ``slow``
+        slowest), -1 for the identity rows; returns the number of coarse unknowns."""
+        k = 0
+        for t in range(self.num_blocks):
+            key = self.key_at(t, slow)
+            if self.coarse_of_key[key] >= 0:
                 self.coarse_of_key[key] = k
                 k += 1
-        for q in range(m):
-            if self.block_of[q] >= 0:
-                self.block_of[q] = self.coarse_of_key[self.block_of[q]]
         return k
 
     @ti.func
@@ -109,12 +173,14 @@ class BlockDeflation:
         return s
 
     @ti.func
-    def assemble_coarse(self, solver, m, k):
-        """W = A Z row by row and E = Z^T W in band storage (lower triangle, factor[c, c - b])."""
+    def assemble_w(self, solver, m, k):
+        """W = A Z row by row (CSR) and the envelope of E: first[c], the least block coupled to block c."""
         for c in range(k):
             self.first[c] = c
-            for o in range(self.bandwidth + 1):
-                self.factor[c, o] = 0.0
+        for q in range(m):                           # block keys to coarse indices
+            key = self.block_of[q]
+            if key >= 0:
+                self.block_of[q] = self.coarse_of_key[key]
         end = 0
         for q in range(m):
             base = end
@@ -137,11 +203,34 @@ class BlockDeflation:
                             end += 1
                     self.w_val[last_s] = self.w_val[last_s] + ti.cast(solver.val[e], ti.f64)
                 for s in range(base, end):
-                    b = self.w_block[s]
-                    if b <= c and c - b <= self.bandwidth:   # always inside the band (bandwidth bound)
-                        self.factor[c, c - b] = self.factor[c, c - b] + self.w_val[s]
-                        self.first[c] = ti.min(self.first[c], b)
+                    self.first[c] = ti.min(self.first[c], self.w_block[s])
         self.w_start[m] = end
+
+    @ti.func
+    def envelope_offsets(self, k) -> ti.i32:
+        """env_start from the envelopes; 0 if they exceed the storage."""
+        self.env_start[0] = 0
+        for c in range(k):
+            self.env_start[c + 1] = self.env_start[c] + c - self.first[c] + 1
+        return self.env_start[k] <= self.storage
+
+    @ti.func
+    def entry(self, c, b):
+        """Position of E's (c, b), first[c] <= b <= c, in the skyline."""
+        return self.env_start[c] + b - self.first[c]
+
+    @ti.func
+    def assemble_e(self, m, k):
+        """E = Z^T W on the envelopes (lower triangle)."""
+        for j in range(self.env_start[k]):
+            self.factor[j] = 0.0
+        for q in range(m):
+            c = self.block_of[q]
+            if c >= 0:
+                for s in range(self.w_start[q], self.w_start[q + 1]):
+                    b = self.w_block[s]
+                    if b <= c:
+                        self.factor[self.entry(c, b)] = self.factor[self.entry(c, b)] + self.w_val[s]
 
     @ti.func
     def cholesky(self, k) -> ti.i32:
@@ -149,29 +238,47 @@ class BlockDeflation:
         ok = 1
         for c in range(k):
             fc = self.first[c]
+            row = self.env_start[c] - fc                # L[c, l] at factor[row + l]
             for b in range(fc, c):
-                s = self.factor[c, c - b]   # f64 (the factor's type)
+                rb = self.env_start[b] - self.first[b]
+                s = self.factor[row + b]   # f64 (the factor's type)
                 for l in range(ti.max(fc, self.first[b]), b):
-                    s -= self.factor[c, c - l] * self.factor[b, b - l]
-                self.factor[c, c - b] = s / self.factor[b, 0]
-            s = self.factor[c, 0]
+                    s -= self.factor[row + l] * self.factor[rb + l]
+                self.factor[row + b] = s / self.factor[rb + b]
+            s = self.factor[row + c]
             for l in range(fc, c):
-                s -= self.factor[c, c - l] * self.factor[c, c - l]
+                s -= self.factor[row + l] * self.factor[row + l]
             if s <= 0.0:
                 ok = 0
                 s = 1.0
-            self.factor[c, 0] = ti.sqrt(s)
+            self.factor[row + c] = ti.sqrt(s)
         return ok
 
     @ti.func
     def setup(self, solver, m) -> ti.i32:
-        """Block map, W, E and its factor for the rows the solver gathered; returns 1 when usable."""
-        k = self.number_blocks(solver, m)
+        """Block map, W, E and its factor for the rows the solver gathered; returns 1 when usable. The blocks are
+        numbered along the narrowest slabs; should those envelopes not fit the storage, row by row."""
+        self.mark_blocks(solver, m)
+        slow = self.narrowest_numbering()
+        k = self.number_blocks(slow)
         self.num_coarse[None] = k
         ok = 0
         if 0 < k <= self.capacity:
-            self.assemble_coarse(solver, m, k)
-            ok = self.cholesky(k)
+            self.assemble_w(solver, m, k)
+            ok = self.envelope_offsets(k)
+            if ok == 0 and slow != self.dim - 1:
+                for q in range(m):                     # back to the block keys, then numbered row by row
+                    c = self.block_of[q]
+                    if c >= 0:
+                        self.block_of[q] = self.block_key(self.ps.order[q])
+                slow = self.dim - 1
+                k = self.number_blocks(slow)
+                self.assemble_w(solver, m, k)
+                ok = self.envelope_offsets(k)
+            if ok:
+                self.assemble_e(m, k)
+                ok = self.cholesky(k)
+        self.slowest_axis[None] = slow
         self.ok[None] = ok
         return ok
 
@@ -233,16 +340,18 @@ class BlockDeflation:
         """g = E^-1 g with the factor: forward then backward substitution on the envelopes."""
         k = self.num_coarse[None]
         for c in range(k):
+            row = self.env_start[c] - self.first[c]
             s = self.g[c]   # f64
             for l in range(self.first[c], c):
-                s -= self.factor[c, c - l] * self.g[l]
-            self.g[c] = s / self.factor[c, 0]
+                s -= self.factor[row + l] * self.g[l]
+            self.g[c] = s / self.factor[row + c]
         for cc in range(k):
             c = k - 1 - cc
-            y = self.g[c] / self.factor[c, 0]
+            row = self.env_start[c] - self.first[c]
+            y = self.g[c] / self.factor[row + c]
             self.g[c] = y
             for l in range(self.first[c], c):
-                self.g[l] = self.g[l] - self.factor[c, c - l] * y
+                self.g[l] = self.g[l] - self.factor[row + l] * y
 
     @ti.func
     def w_row_product(self, q):
