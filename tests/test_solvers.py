@@ -299,38 +299,23 @@ def test_deflation_numbers_the_blocks_across_the_narrow_way():
         assert np.abs(p_d - ref).max() < 1e-7 * np.abs(ref).max()
 
 
-def test_deflation_beyond_its_storage_solves_undeflated():
-    """Envelopes that do not fit the factor's storage (numbered either way) leave the solve undeflated: the same
-    iterations as the plain solver, to the tolerance."""
-    from taichi_mps.fluid.ppe import PCGSolver
-    from taichi_mps.simulation import Simulation
-
-    init_taichi("cpu", "f64", 2)
-    sim = Simulation(case_from_dict(shallow_layer(tolerance=1e-10)))
-    sim.step()
-    plain = PCGSolver(sim.fluid, 1e-10, 2000, warm_start=False)
-    small = PCGSolver(sim.fluid, 1e-10, 2000, warm_start=False, deflation_block=4)
-    small.deflation.storage = 10          # before the first solve compiles it
-    it_p, _ = plain.solve()
-    it_s, res_s = small.solve()
-    assert small.deflation.num_coarse[None] > 10 and small.deflation.ok[None] == 0
-    assert it_s == it_p and res_s <= 1e-10
-
-
-def test_deflation_beyond_its_capacity_solves_undeflated():
+@pytest.mark.parametrize("limit", ["capacity", "storage"])
+def test_deflation_beyond_its_capacity_or_storage_solves_undeflated(limit):
     """The coarse factor holds ``capacity`` blocks (sized for the liquid, not for the whole search grid with its
-    splash room); a solve that finds more blocks in the system runs plain MIC(0)-PCG (same iterations as the
-    undeflated solver) and still reaches the tolerance."""
+    splash room) in ``storage`` entries (sized for envelopes numbered row by row). A solve that finds more blocks
+    in the system (a column), or envelopes that fit neither numbering (a shallow layer), runs plain MIC(0)-PCG
+    (same iterations as the undeflated solver) and still reaches the tolerance."""
     from taichi_mps.fluid.ppe import PCGSolver
     from taichi_mps.simulation import Simulation
 
     init_taichi("cpu", "f64", 2)
-    sim = Simulation(case_from_dict(deep_column(tolerance=1e-10)))
+    case, value = (deep_column, 3) if limit == "capacity" else (shallow_layer, 10)
+    sim = Simulation(case_from_dict(case(tolerance=1e-10)))
     sim.step()
     plain = PCGSolver(sim.fluid, 1e-10, 2000, warm_start=False)
     small = PCGSolver(sim.fluid, 1e-10, 2000, warm_start=False, deflation_block=4)
-    small.deflation.capacity = 3          # before the first solve compiles it
+    setattr(small.deflation, limit, value)   # before the first solve compiles it
     it_p, _ = plain.solve()
     it_s, res_s = small.solve()
-    assert small.deflation.num_coarse[None] > 3 and small.deflation.ok[None] == 0
+    assert small.deflation.num_coarse[None] > value and small.deflation.ok[None] == 0
     assert it_s == it_p and res_s <= 1e-10
