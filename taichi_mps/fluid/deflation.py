@@ -115,14 +115,22 @@ class BlockDeflation:
     @ti.func
     def mark_blocks(self, solver, m):
         """coarse_of_key: 0 for the blocks holding a row in the system, -1 for the others; block_of[q]: the block
-        key of row q, -1 for the identity rows (free surface, dummies)."""
+        key of row q, -1 for the identity rows (free surface, dummies); line_count: the marked blocks per slab."""
         for key in range(self.num_blocks):
             self.coarse_of_key[key] = -1
+        for j in range(self.line_count.shape[0]):
+            self.line_count[j] = 0
         for q in range(m):
             key = -1
             if solver.f.in_system[self.ps.order[q]]:
                 key = self.block_key(self.ps.order[q])
-                self.coarse_of_key[key] = 0
+                if self.coarse_of_key[key] != 0:         # the block's first row: count it in its slabs
+                    self.coarse_of_key[key] = 0
+                    rest = key
+                    for d in ti.static(range(self.dim)):
+                        j = self.line_start[d] + rest % self.block_shape[d]
+                        self.line_count[j] = self.line_count[j] + 1
+                        rest = rest // self.block_shape[d]
             self.block_of[q] = key
 
     @ti.func
@@ -131,16 +139,7 @@ class BlockDeflation:
         squared counts). Numbered slab by slab, a block couples to the previous slab, so E's envelope is about
         one slab wide and the Cholesky costs ~ sum of squared slab counts: for a water column the rows (the last
         axis slowest), once the water spreads over the floor the columns (a layer 8x wider than deep at 80k
-        particles: envelopes of 116 blocks numbered by rows)."""
-        for j in range(self.line_count.shape[0]):
-            self.line_count[j] = 0
-        for key in range(self.num_blocks):
-            if self.coarse_of_key[key] == 0:
-                rest = key
-                for d in ti.static(range(self.dim)):
-                    j = self.line_start[d] + rest % self.block_shape[d]
-                    self.line_count[j] = self.line_count[j] + 1
-                    rest = rest // self.block_shape[d]
+        particles: envelopes of 116 blocks numbered by rows). From the slab counts of ``mark_blocks``."""
         slow = self.dim - 1
         best = ti.i64(1 << 62)
         for d in ti.static(range(self.dim)):
@@ -153,15 +152,20 @@ class BlockDeflation:
         return slow
 
     @ti.func
-    def number_blocks(self, slow):
+    def number_blocks(self, m, slow):
         """block_of[q]: compact coarse index of each row in the system (its block's place with axis ``slow``
-        slowest), -1 for the identity rows; returns the number of coarse unknowns."""
+        slowest; block_of holds the block keys until then), -1 for the identity rows; returns the number of
+        coarse unknowns."""
         k = 0
         for t in range(self.num_blocks):
             key = self.key_at(t, slow)
             if self.coarse_of_key[key] >= 0:
                 self.coarse_of_key[key] = k
                 k += 1
+        for q in range(m):
+            key = self.block_of[q]
+            if key >= 0:
+                self.block_of[q] = self.coarse_of_key[key]
         return k
 
     @ti.func
@@ -177,10 +181,6 @@ class BlockDeflation:
         """W = A Z row by row (CSR) and the envelope of E: first[c], the least block coupled to block c."""
         for c in range(k):
             self.first[c] = c
-        for q in range(m):                           # block keys to coarse indices
-            key = self.block_of[q]
-            if key >= 0:
-                self.block_of[q] = self.coarse_of_key[key]
         end = 0
         for q in range(m):
             base = end
@@ -215,9 +215,9 @@ class BlockDeflation:
         return self.env_start[k] <= self.storage
 
     @ti.func
-    def entry(self, c, b):
-        """Position of E's (c, b), first[c] <= b <= c, in the skyline."""
-        return self.env_start[c] + b - self.first[c]
+    def row_origin(self, c):
+        """E's (c, b), first[c] <= b <= c, is factor[row_origin(c) + b] (the skyline)."""
+        return self.env_start[c] - self.first[c]
 
     @ti.func
     def assemble_e(self, m, k):
@@ -230,7 +230,8 @@ class BlockDeflation:
                 for s in range(self.w_start[q], self.w_start[q + 1]):
                     b = self.w_block[s]
                     if b <= c:
-                        self.factor[self.entry(c, b)] = self.factor[self.entry(c, b)] + self.w_val[s]
+                        e = self.row_origin(c) + b
+                        self.factor[e] = self.factor[e] + self.w_val[s]
 
     @ti.func
     def cholesky(self, k) -> ti.i32:
@@ -238,9 +239,9 @@ class BlockDeflation:
         ok = 1
         for c in range(k):
             fc = self.first[c]
-            row = self.env_start[c] - fc                # L[c, l] at factor[row + l]
+            row = self.row_origin(c)                    # L[c, l] at factor[row + l]
             for b in range(fc, c):
-                rb = self.env_start[b] - self.first[b]
+                rb = self.row_origin(b)
                 s = self.factor[row + b]   # f64 (the factor's type)
                 for l in range(ti.max(fc, self.first[b]), b):
                     s -= self.factor[row + l] * self.factor[rb + l]
@@ -260,7 +261,7 @@ class BlockDeflation:
         numbered along the narrowest slabs; should those envelopes not fit the storage, row by row."""
         self.mark_blocks(solver, m)
         slow = self.narrowest_numbering()
-        k = self.number_blocks(slow)
+        k = self.number_blocks(m, slow)
         self.num_coarse[None] = k
         ok = 0
         if 0 < k <= self.capacity:
@@ -272,7 +273,7 @@ class BlockDeflation:
                     if c >= 0:
                         self.block_of[q] = self.block_key(self.ps.order[q])
                 slow = self.dim - 1
-                k = self.number_blocks(slow)
+                k = self.number_blocks(m, slow)
                 self.assemble_w(solver, m, k)
                 ok = self.envelope_offsets(k)
             if ok:
@@ -340,14 +341,14 @@ class BlockDeflation:
         """g = E^-1 g with the factor: forward then backward substitution on the envelopes."""
         k = self.num_coarse[None]
         for c in range(k):
-            row = self.env_start[c] - self.first[c]
+            row = self.row_origin(c)
             s = self.g[c]   # f64
             for l in range(self.first[c], c):
                 s -= self.factor[row + l] * self.g[l]
             self.g[c] = s / self.factor[row + c]
         for cc in range(k):
             c = k - 1 - cc
-            row = self.env_start[c] - self.first[c]
+            row = self.row_origin(c)
             y = self.g[c] / self.factor[row + c]
             self.g[c] = y
             for l in range(self.first[c], c):
