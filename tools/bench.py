@@ -13,6 +13,8 @@
     python tools/bench.py --sizes 80000 --solvers pcg amg --schemes cmps-hs        # AMG against MIC(0)-PCG
     python tools/bench.py --precisions f64 f32 --repeat 2                          # separate processes
     python tools/bench.py --precision-race --sizes 9000 --repeat 6                 # f64/f32 in one process
+    python tools/bench.py --run-to 1.0 --sizes 9000 --set mps.gradient_background=smoothed   # a whole run, by
+                                               # windows of simulated time, against the first steps' figure
 
 Every row also gives kernel launches per step (by kernel in the JSON; Python field reads such as
 ``field[None]`` go through Taichi's accessors and are not counted there), host reads per step (``host_reads``:
@@ -29,6 +31,11 @@ of particles (fluid + wall + dummy). ``--warmup`` steps compile and settle the w
 ``--steps`` steps are timed twice: once plain (throughput), once with a ti.sync() after each phase
 (the split by phase). Prints a table and writes JSON (``--json``, default out/bench.json).
 Timings on shared machines are noisy: compare ratios measured in the same run.
+
+The table times the first steps, where the column still stands on a lattice. ``--run-to T`` runs the dam break
+from the start to t = T s instead and reports each window of simulated time (``--windows``): steps, ms per step,
+PPE iterations, dt, and the whole run's throughput against that of the table's steps timed in the same run
+(the table's window: steps ``--warmup`` to ``--warmup + --steps``).
 """
 from __future__ import annotations
 
@@ -236,6 +243,88 @@ def worker(cfg: dict) -> dict:
             "sim_time_at_end": sim.t, "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
 
 
+def worker_run_to(cfg: dict) -> dict:
+    """The dam break from the start to t = cfg['run_to'] s: the table's window (``warmup`` steps, then ``steps``
+    timed), then every step to the end, timed by windows of simulated time. A run that stops (diverges) reports
+    how far it got."""
+    import numpy as np
+    import taichi as ti
+
+    from taichi_mps.config import load_case
+    from taichi_mps.simulation import Simulation
+
+    overrides = [f"domain.particle_spacing={cfg['spacing']}", f"backend.threads={cfg['threads']}",
+                 f"mps.pressure_solver.tolerance={cfg['tolerance']}", f"backend.precision={cfg['precision']}",
+                 f"mps.scheme={cfg['scheme']}", f"mps.pressure_solver.method={cfg['solver']}"] + cfg["set"]
+    sim = Simulation(load_case(ROOT / "cases" / "dam_break.yaml", overrides))
+    t_end, edges = cfg["run_to"], np.linspace(0.0, cfg["run_to"], cfg["windows"] + 1)[1:]
+    windows, table, error = [], None, None
+    run_wall = run_steps = 0
+    t0 = time.perf_counter()
+    sim.step()   # compiles every kernel: not part of the run's figure
+    ti.sync()
+    first_step_s = time.perf_counter() - t0
+    table_from, table_wall, table_its = cfg["warmup"] - 1, 0.0, []   # the table's window: after the first warmup
+    table_phases = dict(sim.phase_time)
+    k, w_steps, w_its, w_wall, w_t0 = 0, 0, [], 0.0, sim.t   # the first window from the first step's end
+
+    solver = sim.solver
+    sim.timing = True   # a ti.sync() after each phase, the table's steps included: the ratio compares like with like
+    base = {}
+
+    def window_start():
+        base["phases"] = dict(sim.phase_time)
+        base["on"] = dict(getattr(solver, "solves_on", {True: 0, False: 0}))
+
+    def close_window():
+        phases = {k: (v - base["phases"][k]) / w_steps * 1e3 for k, v in sim.phase_time.items() if k != "dem"}
+        on = {k: v - base["on"][k] for k, v in getattr(solver, "solves_on", {True: 0, False: 0}).items()}
+        windows.append({"t_from": w_t0, "t_to": sim.t, "steps": w_steps, "ms_per_step": w_wall / w_steps * 1e3,
+                        "ppe_iterations": float(np.mean(w_its)), "ppe_iterations_max": int(max(w_its)),
+                        "dt": (sim.t - w_t0) / w_steps, "phases_ms": phases,
+                        "ppe_workers": getattr(solver, "workers", 1), "two_core_solves": on[True], "one_core_solves": on[False]})
+
+    window_start()
+
+    try:
+        while sim.t < t_end:
+            s0 = time.perf_counter()
+            sim.step()
+            ti.sync()
+            dt_wall = time.perf_counter() - s0
+            run_wall += dt_wall
+            run_steps += 1
+            w_steps += 1
+            w_wall += dt_wall
+            w_its.append(sim.last_ppe[0])
+            if table is None and run_steps > table_from:
+                table_wall += dt_wall
+                table_its.append(sim.last_ppe[0])
+                if run_steps - table_from == cfg["steps"]:
+                    table = {"steps": cfg["steps"], "ms_per_step": table_wall / cfg["steps"] * 1e3,
+                             "ppe_iterations": float(np.mean(table_its)),
+                             "phases_ms": {k: (v - table_phases[k]) / cfg["steps"] * 1e3
+                                           for k, v in sim.phase_time.items() if k != "dem"}}
+            elif run_steps == table_from:
+                table_phases = dict(sim.phase_time)
+            if sim.t >= edges[min(k, len(edges) - 1)] - 1e-12:
+                close_window()
+                k, w_steps, w_its, w_wall, w_t0 = k + 1, 0, [], 0.0, sim.t
+                window_start()
+    except Exception as e:   # a diverged run: what it reached is the result
+        error = f"{type(e).__name__}: {e}"
+    if w_steps:
+        close_window()
+    N = sim.ps.n
+    run = {"steps": run_steps, "wall_s": run_wall, "ms_per_step": run_wall / max(run_steps, 1) * 1e3,
+           "particle_steps_per_s": N * run_steps / run_wall if run_wall else 0.0, "t_reached": sim.t}
+    if table:
+        table["particle_steps_per_s"] = N * 1e3 / table["ms_per_step"]
+        run["throughput_vs_table"] = run["particle_steps_per_s"] / table["particle_steps_per_s"]
+    return {**cfg, "particles": N, "fluid_particles": sim.num_fluid, "first_step_s": first_step_s,
+            "table_window": table, "run": run, "windows": windows, "stopped": error}
+
+
 def worker_precision(cfg: dict) -> dict:
     """f64 against f32 in one process: rounds of (f64 block, f32 block), each block a fresh Simulation after
     ti.init with that precision, ``warmup`` steps, then ``steps`` timed steps. The per-round ratio and the
@@ -386,6 +475,46 @@ def scaling_exponent(rows):
     return out
 
 
+def run_to(args) -> None:
+    """``--run-to``: one whole run per size (the first scheme, solver and precision given), its windows printed."""
+    if args.run_to <= 0.0 or args.windows < 1:
+        sys.exit("bench.py: --run-to must be > 0 and --windows >= 1")
+    rows = []
+    for size in args.sizes:
+        cfg = {"target": size, "spacing": spacing_for(size), "run_to": args.run_to, "windows": args.windows,
+               "scheme": args.schemes[0], "solver": args.solvers[0], "precision": args.precisions[0],
+               "threads": args.threads, "tolerance": args.tolerance, "steps": args.steps, "warmup": args.warmup,
+               "set": list(args.set)}
+        r = run_config(cfg)
+        rows.append(r)
+        if "error" in r:
+            print(f"{size:>7} ERROR {r['error']}", flush=True)
+            continue
+        print(f"{r['particles']} particles ({r['fluid_particles']} fluid), {r['scheme']}, {r['solver']}, "
+              f"{r['precision']}, {r['threads']} threads, to t = {args.run_to:g} s", flush=True)
+        print(f"{'t from':>7} {'t to':>7} {'steps':>6} {'ms/step':>8} {'p-steps/s':>10} {'PPE it':>7} {'max':>4} "
+              f"{'dt':>9} {'nbr':>6} {'expl':>6} {'asm':>6} {'solve':>7} {'proj':>6} {'2-core':>6}")
+        for w in r["windows"]:
+            p = w["phases_ms"]
+            print(f"{w['t_from']:>7.3f} {w['t_to']:>7.3f} {w['steps']:>6} {w['ms_per_step']:>8.2f} "
+                  f"{r['particles'] / w['ms_per_step'] * 1e3:>10.0f} {w['ppe_iterations']:>7.1f} "
+                  f"{w['ppe_iterations_max']:>4} {w['dt']:>9.3g} {p['neighbours']:>6.2f} {p['explicit']:>6.2f} "
+                  f"{p['ppe_assembly']:>6.2f} {p['ppe_solve']:>7.2f} {p['projection']:>6.2f} {two_core_share(w):>6}")
+        run, tab = r["run"], r["table_window"]
+        line = (f"whole run: {run['steps']} steps to t = {run['t_reached']:.4g} s in {run['wall_s']:.1f} s, "
+                f"{run['ms_per_step']:.2f} ms/step, {run['particle_steps_per_s']:.0f} particle-steps/s")
+        if tab:
+            p = tab["phases_ms"]
+            line += (f"\nthe table's steps {args.warmup}-{args.warmup + tab['steps']} in this run: {tab['ms_per_step']:.2f} "
+                     f"ms/step, {tab['ppe_iterations']:.1f} PPE it (nbr {p['neighbours']:.2f}, expl {p['explicit']:.2f}, "
+                     f"asm {p['ppe_assembly']:.2f}, solve {p['ppe_solve']:.2f}, proj {p['projection']:.2f} ms); "
+                     f"the whole run {run['throughput_vs_table']:.2f}x their throughput")
+        print(line)
+        if r["stopped"]:
+            print(f"stopped: {r['stopped']}")
+    write_json(Path(args.json).with_name("bench_run_to.json"), {"rows": rows})
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--worker", help=argparse.SUPPRESS)
@@ -411,12 +540,17 @@ def main():
     ap.add_argument("--max-direct", type=int, default=20000, help="skip the direct solver above this size")
     ap.add_argument("--dem", action="store_true", help="run the DEM benchmark instead")
     ap.add_argument("--coupled", action="store_true", help="run the coupled benchmark (Zhang case) instead")
+    ap.add_argument("--run-to", type=float, default=None, metavar="T",
+                    help="run the dam break from the start to t = T s, timed by windows of simulated time")
+    ap.add_argument("--windows", type=int, default=10, help="--run-to: windows of simulated time")
     ap.add_argument("--json", default=str(ROOT / "out" / "bench.json"))
     args = ap.parse_args()
     if args.worker:
         cfg = json.loads(args.worker)
         if "rounds" in cfg:
             print(json.dumps(worker_precision(cfg)))
+        elif "run_to" in cfg:
+            print(json.dumps(worker_run_to(cfg)))
         else:
             print(json.dumps(worker_coupled(cfg) if "model" in cfg else worker(cfg)))
         return
@@ -427,6 +561,9 @@ def main():
                                             tolerance_f32=args.tolerance_f32 or args.tolerance))
             print(json.dumps(r), flush=True)
             write_json(Path(args.json).with_name(f"bench_precision_{size}.json"), r, announce=False)
+        return
+    if args.run_to is not None:
+        run_to(args)
         return
     if args.coupled:
         rows = []

@@ -205,13 +205,16 @@ class ParticleSystem:
                         k += c * self.cell_stride[d]
                     if inside:
                         for q in range(self.cell_start[k + lo], self.cell_start[k + hi + 1]):
+                            # branch-free append: j goes into the next free slot, near or not, and the count moves
+                            # on only if it is near (see docs/performance.md, "Branches on distance")
                             j = self.cell_particles[q]
-                            if j != i and (self.pos[j] - self.pos[i]).norm_sqr() < self.search_radius ** 2:
-                                if cnt < self.max_neighbours:
-                                    self.neighbours[i, cnt] = j
-                                    cnt += 1
-                                else:
-                                    ti.atomic_max(self.overflow[None], 1)
+                            near = (j != i) & ((self.pos[j] - self.pos[i]).norm_sqr() < self.search_radius ** 2)
+                            if cnt < self.max_neighbours:   # taken until the list is full
+                                self.neighbours[i, cnt] = j
+                            cnt += near
+            if cnt > self.max_neighbours:
+                ti.atomic_max(self.overflow[None], 1)
+                cnt = self.max_neighbours
             self.neighbour_count[i] = cnt
 
     @ti.func
