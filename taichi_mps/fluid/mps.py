@@ -46,16 +46,18 @@ from .particles import ParticleSystem
 
 COUNT_FRACTION = 0.85        # surface_detection 'count': sparse below this share of the lattice's neighbours
 ASYMMETRY_FRACTION = 0.25    # surface_detection 'asymmetry': surface above this share of a flat surface's |a|
+TINY_DISTANCE = 1e-10   # [m] floor of r in the branch-free 1/r, 1/r^2, 1/r^3 terms (their weight is 0 at r = 0;
+#                        TINY_DISTANCE^3 is still a normal f32)
 BACKGROUND_TAPER = (10.0, 30.0)  # gradient_background 'smoothed': P = 0 below 10 rho |g| l0, the smoothed p above 30
 
 
 @ti.func
 def weight(r, re):
-    """Eq. (1): w(r) = re/r - 1 for r < re, else 0."""
-    w = 0.0
-    if 0.0 < r < re:
-        w = re / r - 1.0
-    return w
+    """Eq. (1): w(r) = re/r - 1 for r < re, else 0, without a branch on r: the listed neighbours reach out to the
+    search radius (re_lap), so for re = re_n whether r < re is a coin toss once the liquid is off the lattice, and
+    mispredicted branches on it doubled the cost of the neighbour loops (docs/performance.md, "Branches on
+    distance"). r = 0 (a coincident pair) gives 0, as before."""
+    return ti.max(re / ti.max(r, TINY_DISTANCE) - 1.0, 0.0) * ti.cast(r > 0.0, float)
 
 
 def hs_lattice_factor(radius: float, d: int = 2) -> float:
@@ -213,8 +215,7 @@ class MPSFluid:
             j = self.ps.neighbours[i, k]
             rij = self.ps.pos[j] - self.ps.pos[i]
             r = rij.norm()
-            if self.counts_in_rate(j, r):
-                s -= self.rate_pair_term(i, j, rij, r, vel)
+            s -= self.rate_pair_share(i, j, rij, r, vel)
         return s
 
     @ti.func
@@ -228,9 +229,11 @@ class MPSFluid:
         return inside
 
     @ti.func
-    def rate_pair_term(self, i, j, rij, r, vel: ti.template()):
-        """(re/|r_ij|^3) (r_ij . u_ij): pair j's share of -Dn_i/Dt (HS source)."""
-        return self.re_n / (r * r * r) * rij.dot(vel[j] - vel[i])
+    def rate_pair_share(self, i, j, rij, r, vel: ti.template()):
+        """(re/|r_ij|^3) (r_ij . u_ij) for j inside re (``counts_in_rate``), else 0: pair j's share of -Dn_i/Dt (HS
+        source). Masked, not branched on r (see ``weight``)."""
+        rr = ti.max(r, TINY_DISTANCE)
+        return ti.cast(self.counts_in_rate(j, r), float) * (self.re_n / (rr * rr * rr) * rij.dot(vel[j] - vel[i]))
 
     @ti.func
     def laplacian_pair_coefficient(self, i, j, w):
@@ -254,8 +257,8 @@ class MPSFluid:
         m = ti.max(phi[i], 0.0)
         for k in range(self.ps.neighbour_count[i]):
             j = self.ps.neighbours[i, k]
-            if self.in_pressure_field(j) and (self.ps.pos[j] - self.ps.pos[i]).norm() < self.re_n:
-                m = ti.min(m, ti.max(phi[j], 0.0))
+            near = self.in_pressure_field(j) & ((self.ps.pos[j] - self.ps.pos[i]).norm() < self.re_n)
+            m = ti.min(m, ti.select(near, ti.max(phi[j], 0.0), m))   # no branch on r (see weight)
         return m
 
     @ti.func
@@ -307,11 +310,11 @@ class MPSFluid:
                 rij = self.ps.pos[j] - self.ps.pos[i]
                 r2 = rij.norm_sqr()
                 w = weight(ti.sqrt(r2), self.re_n)
-                if w > 0.0:
-                    if ti.static(shifted):
-                        g += (ti.max(phi[j], 0.0) - self.bg_p[j] + offset) * rij * (w / r2)
-                    else:
-                        g += (ti.max(phi[j], 0.0) + offset) * rij * (w / r2)
+                f = w / ti.max(r2, TINY_DISTANCE * TINY_DISTANCE)   # 0 outside re: no branch on r (weight)
+                if ti.static(shifted):
+                    g += (ti.max(phi[j], 0.0) - self.bg_p[j] + offset) * rij * f
+                else:
+                    g += (ti.max(phi[j], 0.0) + offset) * rij * f
         return self.grad_coeff * g
 
     @ti.func
@@ -520,8 +523,8 @@ class MPSFluid:
             rij = self.ps.pos[j] - self.ps.pos[i]
             r = rij.norm()
             if ti.static(self.rate_in_row_walk):
-                if rate_row and self.counts_in_rate(j, r):
-                    sums.rate -= self.rate_pair_term(i, j, rij, r, self.vel_star)
+                if rate_row:
+                    sums.rate -= self.rate_pair_share(i, j, rij, r, self.vel_star)
             w = weight(r, self.re_lap)
             if surface_candidate:
                 self.surface_pair_terms(sums, rij, r, w)
