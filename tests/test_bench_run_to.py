@@ -33,3 +33,19 @@ def test_run_to_windows_tile_the_run():
     # the table's 5 steps are part of the run: their wall time is at most the run's
     assert tab["ms_per_step"] * 5 <= run["wall_s"] * 1e3 + 1e-9
     assert run["throughput_vs_table"] == pytest.approx(tab["ms_per_step"] / run["ms_per_step"])
+
+
+def test_late_state_is_made_once_and_every_round_starts_from_it(tmp_path):
+    """--late: the first run writes the state at t >= T, a second run loads it; every round of both starts from that
+    state (one thread: deterministic), so each round takes the same PPE iterations as every other."""
+    f = tmp_path / "late.npz"
+    cfg = {"target": 0, "spacing": 0.01, "late": 0.02, "state_file": str(f), "rounds": 2, "scheme": "cmps-hs",
+           "solver": "pcg", "precision": "f64", "threads": 1, "tolerance": 1e-8, "steps": 3, "set": []}
+    made = bench.worker_late(cfg)
+    assert made["state_made"] and f.exists() and made["state_t"] >= 0.02
+    loaded = bench.worker_late(cfg)
+    assert not loaded["state_made"] and loaded["state_t"] == made["state_t"]
+    its = [r["ppe_iterations"] for r in made["rounds_measured"] + loaded["rounds_measured"]]
+    assert len(its) == 4 and len(set(its)) == 1 and its[0] > 0
+    assert all(r["phases_ms"]["ppe_solve"] > 0 for r in loaded["rounds_measured"])
+    assert not list(tmp_path.glob("*.part.npz"))   # the state was written whole, then moved into place

@@ -15,6 +15,8 @@
     python tools/bench.py --precision-race --sizes 9000 --repeat 6                 # f64/f32 in one process
     python tools/bench.py --run-to 1.0 --sizes 9000 --set mps.gradient_background=smoothed   # a whole run, by
                                                # windows of simulated time, against the first steps' figure
+    python tools/bench.py --late 0.3 --state-file out/late_9k.npz --sizes 9000 --repeat 3   # steps from one
+                                               # saved late state (made once, then shared by every checkout)
 
 Every row also gives kernel launches per step (by kernel in the JSON; Python field reads such as
 ``field[None]`` go through Taichi's accessors and are not counted there), host reads per step (``host_reads``:
@@ -36,6 +38,12 @@ The table times the first steps, where the column still stands on a lattice. ``-
 from the start to t = T s instead and reports each window of simulated time (``--windows``): steps, ms per step,
 PPE iterations, dt, and the whole run's throughput against that of the table's steps timed in the same run
 (the table's window: steps ``--warmup`` to ``--warmup + --steps``).
+
+A change that moves the round-off sends a chaotic run into another realisation (at 9k particles, 117 l0 deep, one
+such change took 4539 steps to t = 0.5 s against 3263: dt follows the fastest particle), so whole runs of two
+versions do not compare step for step. ``--late T --state-file F`` times ``--steps`` steps from one saved state at
+t = T s instead (``--repeat`` rounds, each from the state after 3 untimed steps): F is written by the first run
+that does not find it, and every later run, of any checkout, starts from the same state.
 """
 from __future__ import annotations
 
@@ -253,10 +261,7 @@ def worker_run_to(cfg: dict) -> dict:
     from taichi_mps.config import load_case
     from taichi_mps.simulation import Simulation
 
-    overrides = [f"domain.particle_spacing={cfg['spacing']}", f"backend.threads={cfg['threads']}",
-                 f"mps.pressure_solver.tolerance={cfg['tolerance']}", f"backend.precision={cfg['precision']}",
-                 f"mps.scheme={cfg['scheme']}", f"mps.pressure_solver.method={cfg['solver']}"] + cfg["set"]
-    sim = Simulation(load_case(ROOT / "cases" / "dam_break.yaml", overrides))
+    sim = Simulation(load_case(ROOT / "cases" / "dam_break.yaml", run_overrides(cfg)))
     t_end, edges = cfg["run_to"], np.linspace(0.0, cfg["run_to"], cfg["windows"] + 1)[1:]
     windows, table, error = [], None, None
     run_wall = run_steps = 0
@@ -282,7 +287,8 @@ def worker_run_to(cfg: dict) -> dict:
         windows.append({"t_from": w_t0, "t_to": sim.t, "steps": w_steps, "ms_per_step": w_wall / w_steps * 1e3,
                         "ppe_iterations": float(np.mean(w_its)), "ppe_iterations_max": int(max(w_its)),
                         "dt": (sim.t - w_t0) / w_steps, "phases_ms": phases,
-                        "ppe_workers": getattr(solver, "workers", 1), "two_core_solves": on[True], "one_core_solves": on[False]})
+                        "ppe_workers": getattr(solver, "workers", 1), "two_core_solves": on[True],
+                        "one_core_solves": on[False]})
 
     window_start()
 
@@ -323,6 +329,58 @@ def worker_run_to(cfg: dict) -> dict:
         run["throughput_vs_table"] = run["particle_steps_per_s"] / table["particle_steps_per_s"]
     return {**cfg, "particles": N, "fluid_particles": sim.num_fluid, "first_step_s": first_step_s,
             "table_window": table, "run": run, "windows": windows, "stopped": error}
+
+
+def run_overrides(cfg: dict) -> list:
+    """The case overrides of a ``--run-to`` / ``--late`` run."""
+    return [f"domain.particle_spacing={cfg['spacing']}", f"backend.threads={cfg['threads']}",
+            f"mps.pressure_solver.tolerance={cfg['tolerance']}", f"backend.precision={cfg['precision']}",
+            f"mps.scheme={cfg['scheme']}", f"mps.pressure_solver.method={cfg['solver']}"] + cfg["set"]
+
+
+def worker_late(cfg: dict) -> dict:
+    """``steps`` steps from the saved state at t = cfg['late'] (made and saved first if the file is missing),
+    ``rounds`` times, with the phase split."""
+    import numpy as np
+    import taichi as ti
+
+    from taichi_mps.config import load_case
+    from taichi_mps.simulation import Simulation
+
+    sim = Simulation(load_case(ROOT / "cases" / "dam_break.yaml", run_overrides(cfg)))
+    path = Path(cfg["state_file"])
+    made = not path.exists()
+    if made:
+        while sim.t < cfg["late"]:
+            sim.step()
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(path.name + ".part.npz")
+        np.savez(tmp, **sim.state_numpy())
+        tmp.replace(path)
+    state = dict(np.load(path))
+    if state["fluid/pos"].shape[0] != sim.ps.n:
+        raise SystemExit(f"{path}: a state of {state['fluid/pos'].shape[0]} particles, this run has {sim.ps.n}")
+    rounds = []
+    for _ in range(cfg["rounds"]):
+        sim.load_state(state)
+        for _ in range(3):
+            sim.step()
+        ti.sync()
+        sim.timing = True
+        for k in sim.phase_time:
+            sim.phase_time[k] = 0.0
+        its = []
+        t0 = time.perf_counter()
+        for _ in range(cfg["steps"]):
+            sim.step()
+            its.append(sim.last_ppe[0])
+        ti.sync()
+        wall = time.perf_counter() - t0
+        sim.timing = False
+        rounds.append({"ms_per_step": wall / cfg["steps"] * 1e3, "ppe_iterations": float(np.mean(its)),
+                       "phases_ms": {k: v / cfg["steps"] * 1e3 for k, v in sim.phase_time.items() if k != "dem"}})
+    return {**cfg, "particles": sim.ps.n, "fluid_particles": sim.num_fluid, "state_t": float(state["t"]),
+            "state_made": made, "rounds_measured": rounds}
 
 
 def worker_precision(cfg: dict) -> dict:
@@ -505,14 +563,38 @@ def run_to(args) -> None:
                 f"{run['ms_per_step']:.2f} ms/step, {run['particle_steps_per_s']:.0f} particle-steps/s")
         if tab:
             p = tab["phases_ms"]
-            line += (f"\nthe table's steps {args.warmup}-{args.warmup + tab['steps']} in this run: {tab['ms_per_step']:.2f} "
-                     f"ms/step, {tab['ppe_iterations']:.1f} PPE it (nbr {p['neighbours']:.2f}, expl {p['explicit']:.2f}, "
+            line += (f"\nthe table's steps {args.warmup}-{args.warmup + tab['steps']} in this run: "
+                     f"{tab['ms_per_step']:.2f} ms/step, {tab['ppe_iterations']:.1f} PPE it "
+                     f"(nbr {p['neighbours']:.2f}, expl {p['explicit']:.2f}, "
                      f"asm {p['ppe_assembly']:.2f}, solve {p['ppe_solve']:.2f}, proj {p['projection']:.2f} ms); "
                      f"the whole run {run['throughput_vs_table']:.2f}x their throughput")
         print(line)
         if r["stopped"]:
             print(f"stopped: {r['stopped']}")
     write_json(Path(args.json).with_name("bench_run_to.json"), {"rows": rows})
+
+
+def late(args) -> None:
+    """``--late``: steps from one saved late state per size, ``--repeat`` rounds."""
+    if args.late <= 0.0 or not args.state_file or len(args.sizes) != 1:
+        sys.exit("bench.py: --late needs T > 0, --state-file and one size (--sizes N)")
+    size = args.sizes[0]
+    cfg = {"target": size, "spacing": spacing_for(size), "late": args.late,
+           "state_file": str(Path(args.state_file).resolve()),
+           "rounds": args.repeat, "scheme": args.schemes[0], "solver": args.solvers[0],
+           "precision": args.precisions[0], "threads": args.threads, "tolerance": args.tolerance,
+           "steps": args.steps, "set": list(args.set)}
+    r = run_config(cfg)
+    if "error" in r:
+        sys.exit(f"bench.py --late: {r['error']}")
+    print(f"{r['particles']} particles, the state at t = {r['state_t']:.4g} s "
+          f"({'made now' if r['state_made'] else 'loaded'}: {args.state_file}), {args.steps} steps per round")
+    print(f"{'round':>5} {'ms/step':>8} {'PPE it':>7} {'nbr':>6} {'expl':>6} {'asm':>6} {'solve':>7} {'proj':>6}")
+    for k, w in enumerate(r["rounds_measured"]):
+        p = w["phases_ms"]
+        print(f"{k:>5} {w['ms_per_step']:>8.2f} {w['ppe_iterations']:>7.1f} {p['neighbours']:>6.2f} "
+              f"{p['explicit']:>6.2f} {p['ppe_assembly']:>6.2f} {p['ppe_solve']:>7.2f} {p['projection']:>6.2f}")
+    write_json(Path(args.json).with_name("bench_late.json"), r)
 
 
 def main():
@@ -543,14 +625,19 @@ def main():
     ap.add_argument("--run-to", type=float, default=None, metavar="T",
                     help="run the dam break from the start to t = T s, timed by windows of simulated time")
     ap.add_argument("--windows", type=int, default=10, help="--run-to: windows of simulated time")
+    ap.add_argument("--late", type=float, default=None, metavar="T",
+                    help="time --steps steps from a saved state at t = T s (--state-file; made if missing)")
+    ap.add_argument("--state-file", default=None, help="--late: the saved state (.npz)")
     ap.add_argument("--json", default=str(ROOT / "out" / "bench.json"))
     args = ap.parse_args()
     if args.worker:
         cfg = json.loads(args.worker)
-        if "rounds" in cfg:
-            print(json.dumps(worker_precision(cfg)))
+        if "late" in cfg:
+            print(json.dumps(worker_late(cfg)))
         elif "run_to" in cfg:
             print(json.dumps(worker_run_to(cfg)))
+        elif "rounds" in cfg:
+            print(json.dumps(worker_precision(cfg)))
         else:
             print(json.dumps(worker_coupled(cfg) if "model" in cfg else worker(cfg)))
         return
@@ -564,6 +651,9 @@ def main():
         return
     if args.run_to is not None:
         run_to(args)
+        return
+    if args.late is not None:
+        late(args)
         return
     if args.coupled:
         rows = []

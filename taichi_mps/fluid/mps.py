@@ -55,8 +55,8 @@ BACKGROUND_TAPER = (10.0, 30.0)  # gradient_background 'smoothed': P = 0 below 1
 def weight(r, re):
     """Eq. (1): w(r) = re/r - 1 for r < re, else 0, without a branch on r: the listed neighbours reach out to the
     search radius (re_lap), so for re = re_n whether r < re is a coin toss once the liquid is off the lattice, and
-    mispredicted branches on it doubled the cost of the neighbour loops (docs/performance.md, "Branches on
-    distance"). r = 0 (a coincident pair) gives 0, as before."""
+    mispredicted branches on it doubled the cost of the neighbour loops (docs/performance.md, "branches on
+    distance", 2026-12-18). r = 0 (a coincident pair) gives 0, as before."""
     return ti.max(re / ti.max(r, TINY_DISTANCE) - 1.0, 0.0) * ti.cast(r > 0.0, float)
 
 

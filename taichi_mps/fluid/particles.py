@@ -206,7 +206,7 @@ class ParticleSystem:
                     if inside:
                         for q in range(self.cell_start[k + lo], self.cell_start[k + hi + 1]):
                             # branch-free append: j goes into the next free slot, near or not, and the count moves
-                            # on only if it is near (see docs/performance.md, "Branches on distance")
+                            # on only if it is near (see docs/performance.md, "branches on distance", 2026-12-18)
                             j = self.cell_particles[q]
                             near = (j != i) & ((self.pos[j] - self.pos[i]).norm_sqr() < self.search_radius ** 2)
                             if cnt < self.max_neighbours:   # taken until the list is full
