@@ -156,6 +156,19 @@ def field_bytes(obj) -> int:
     return total
 
 
+def case_overrides(cfg: dict) -> list:
+    """The dam-break case overrides of a run configuration (``worker``, ``worker_run_to``, ``worker_late``)."""
+    return [f"domain.particle_spacing={cfg['spacing']}", f"mps.scheme={cfg['scheme']}",
+            f"mps.pressure_solver.method={cfg['solver']}", f"backend.threads={cfg['threads']}",
+            f"mps.pressure_solver.tolerance={cfg['tolerance']}", f"backend.precision={cfg.get('precision', 'f64')}",
+            f"mps.pressure_solver.preconditioner={cfg.get('preconditioner', 'mic')}"] + cfg.get("set", [])
+
+
+def phases_per_step(sim, before: dict, steps: int) -> dict:
+    """ms per step of each phase of ``sim.phase_time`` since the snapshot ``before`` (the DEM's apart)."""
+    return {k: (v - before.get(k, 0.0)) / steps * 1e3 for k, v in sim.phase_time.items() if k != "dem"}
+
+
 def worker(cfg: dict) -> dict:
     import numpy as np
     import taichi as ti
@@ -170,13 +183,7 @@ def worker(cfg: dict) -> dict:
     if cfg.get("profile"):   # per-task (parallel loop) counts and times from Taichi's kernel profiler
         _init = ti.init
         ti.init = lambda *a, **k: _init(*a, **{**k, "kernel_profiler": True})
-    overrides = [f"domain.particle_spacing={cfg['spacing']}", f"mps.scheme={cfg['scheme']}",
-                 f"mps.pressure_solver.method={cfg['solver']}", f"backend.threads={cfg['threads']}",
-                 f"mps.pressure_solver.tolerance={cfg['tolerance']}",
-                 f"backend.precision={cfg.get('precision', 'f64')}",
-                 f"mps.pressure_solver.preconditioner={cfg.get('preconditioner', 'mic')}"]
-    overrides += cfg.get("set", [])
-    case = load_case(ROOT / "cases" / "dam_break.yaml", overrides)
+    case = load_case(ROOT / "cases" / "dam_break.yaml", case_overrides(cfg))
     t0 = time.perf_counter()
     sim = Simulation(case)
     t_init = time.perf_counter() - t0
@@ -221,7 +228,7 @@ def worker(cfg: dict) -> dict:
         sim.step()
     ti.sync()
     wall_sync = time.perf_counter() - t1
-    phases = {k: v / n * 1e3 for k, v in sim.phase_time.items() if k != "dem"}
+    phases = phases_per_step(sim, {}, n)
     phases["other"] = wall_sync / n * 1e3 - sum(phases.values())
     # output cost: one VTU of all particles (written once per output time, not per step)
     from taichi_mps.io.output import write_vtu
@@ -261,7 +268,7 @@ def worker_run_to(cfg: dict) -> dict:
     from taichi_mps.config import load_case
     from taichi_mps.simulation import Simulation
 
-    sim = Simulation(load_case(ROOT / "cases" / "dam_break.yaml", run_overrides(cfg)))
+    sim = Simulation(load_case(ROOT / "cases" / "dam_break.yaml", case_overrides(cfg)))
     t_end, edges = cfg["run_to"], np.linspace(0.0, cfg["run_to"], cfg["windows"] + 1)[1:]
     windows, table, error = [], None, None
     run_wall = run_steps = 0
@@ -270,7 +277,6 @@ def worker_run_to(cfg: dict) -> dict:
     ti.sync()
     first_step_s = time.perf_counter() - t0
     table_from, table_wall, table_its = cfg["warmup"] - 1, 0.0, []   # the table's window: after the first warmup
-    table_phases = dict(sim.phase_time)
     k, w_steps, w_its, w_wall, w_t0 = 0, 0, [], 0.0, sim.t   # the first window from the first step's end
 
     solver = sim.solver
@@ -282,7 +288,7 @@ def worker_run_to(cfg: dict) -> dict:
         base["on"] = dict(getattr(solver, "solves_on", {True: 0, False: 0}))
 
     def close_window():
-        phases = {k: (v - base["phases"][k]) / w_steps * 1e3 for k, v in sim.phase_time.items() if k != "dem"}
+        phases = phases_per_step(sim, base["phases"], w_steps)
         on = {k: v - base["on"][k] for k, v in getattr(solver, "solves_on", {True: 0, False: 0}).items()}
         windows.append({"t_from": w_t0, "t_to": sim.t, "steps": w_steps, "ms_per_step": w_wall / w_steps * 1e3,
                         "ppe_iterations": float(np.mean(w_its)), "ppe_iterations_max": int(max(w_its)),
@@ -294,6 +300,8 @@ def worker_run_to(cfg: dict) -> dict:
 
     try:
         while sim.t < t_end:
+            if run_steps == table_from:
+                table_phases = dict(sim.phase_time)
             s0 = time.perf_counter()
             sim.step()
             ti.sync()
@@ -309,10 +317,7 @@ def worker_run_to(cfg: dict) -> dict:
                 if run_steps - table_from == cfg["steps"]:
                     table = {"steps": cfg["steps"], "ms_per_step": table_wall / cfg["steps"] * 1e3,
                              "ppe_iterations": float(np.mean(table_its)),
-                             "phases_ms": {k: (v - table_phases[k]) / cfg["steps"] * 1e3
-                                           for k, v in sim.phase_time.items() if k != "dem"}}
-            elif run_steps == table_from:
-                table_phases = dict(sim.phase_time)
+                             "phases_ms": phases_per_step(sim, table_phases, cfg["steps"])}
             if sim.t >= edges[min(k, len(edges) - 1)] - 1e-12:
                 close_window()
                 k, w_steps, w_its, w_wall, w_t0 = k + 1, 0, [], 0.0, sim.t
@@ -331,13 +336,6 @@ def worker_run_to(cfg: dict) -> dict:
             "table_window": table, "run": run, "windows": windows, "stopped": error}
 
 
-def run_overrides(cfg: dict) -> list:
-    """The case overrides of a ``--run-to`` / ``--late`` run."""
-    return [f"domain.particle_spacing={cfg['spacing']}", f"backend.threads={cfg['threads']}",
-            f"mps.pressure_solver.tolerance={cfg['tolerance']}", f"backend.precision={cfg['precision']}",
-            f"mps.scheme={cfg['scheme']}", f"mps.pressure_solver.method={cfg['solver']}"] + cfg["set"]
-
-
 def worker_late(cfg: dict) -> dict:
     """``steps`` steps from the saved state at t = cfg['late'] (made and saved first if the file is missing),
     ``rounds`` times, with the phase split."""
@@ -347,7 +345,7 @@ def worker_late(cfg: dict) -> dict:
     from taichi_mps.config import load_case
     from taichi_mps.simulation import Simulation
 
-    sim = Simulation(load_case(ROOT / "cases" / "dam_break.yaml", run_overrides(cfg)))
+    sim = Simulation(load_case(ROOT / "cases" / "dam_break.yaml", case_overrides(cfg)))
     path = Path(cfg["state_file"])
     made = not path.exists()
     if made:
@@ -367,8 +365,7 @@ def worker_late(cfg: dict) -> dict:
             sim.step()
         ti.sync()
         sim.timing = True
-        for k in sim.phase_time:
-            sim.phase_time[k] = 0.0
+        before = dict(sim.phase_time)
         its = []
         t0 = time.perf_counter()
         for _ in range(cfg["steps"]):
@@ -378,7 +375,7 @@ def worker_late(cfg: dict) -> dict:
         wall = time.perf_counter() - t0
         sim.timing = False
         rounds.append({"ms_per_step": wall / cfg["steps"] * 1e3, "ppe_iterations": float(np.mean(its)),
-                       "phases_ms": {k: v / cfg["steps"] * 1e3 for k, v in sim.phase_time.items() if k != "dem"}})
+                       "phases_ms": phases_per_step(sim, before, cfg["steps"])})
     return {**cfg, "particles": sim.ps.n, "fluid_particles": sim.num_fluid, "state_t": float(state["t"]),
             "state_made": made, "rounds_measured": rounds}
 
@@ -493,14 +490,19 @@ HEADER = (f"{'N':>7} {'fluid':>6} {'scheme':>8} {'solver':>6} {'prec':>4} {'ms/s
           f"{'B/part':>6} {'2-core':>6}")
 
 
+def phase_cells(p: dict) -> str:
+    """The five phase columns (nbr, expl, asm, solve, proj) of a row, in ms per step."""
+    return (f"{p['neighbours']:>6.2f} {p['explicit']:>6.2f} {p['ppe_assembly']:>6.2f} {p['ppe_solve']:>7.2f} "
+            f"{p['projection']:>6.2f}")
+
+
 def format_row(r) -> str:
     if "error" in r:
         return f"{r.get('target', '?'):>7} {'':>6} {r['scheme']:>8} {r['solver']:>6} ERROR {r['error']}"
     p = r["phases_ms"]
     return (f"{r['particles']:>7} {r['fluid_particles']:>6} {r['scheme']:>8} {r['solver']:>6} "
             f"{r.get('precision', 'f64'):>4} {r['ms_per_step']:>8.2f} "
-            f"{r['particle_steps_per_s']:>10.0f} {r['ppe_iterations']:>7.0f} {p['neighbours']:>6.2f} "
-            f"{p['explicit']:>6.2f} {p['ppe_assembly']:>6.2f} {p['ppe_solve']:>7.2f} {p['projection']:>6.2f} "
+            f"{r['particle_steps_per_s']:>10.0f} {r['ppe_iterations']:>7.0f} {phase_cells(p)} "
             f"{r['launches_per_step']:>6.1f} {r['init_s']:>6.2f} {r['first_step_s']:>6.2f} {r['peak_rss_mb']:>6.0f} "
             f"{r.get('field_bytes_per_particle', float('nan')):>6.0f} {two_core_share(r):>6}")
 
@@ -533,16 +535,21 @@ def scaling_exponent(rows):
     return out
 
 
+def single_run_config(args, size: int, **mode) -> dict:
+    """The configuration of a ``--run-to`` / ``--late`` run at about ``size`` particles: the first scheme, solver
+    and precision given, plus the mode's own keys."""
+    return {"target": size, "spacing": spacing_for(size), "scheme": args.schemes[0], "solver": args.solvers[0],
+            "precision": args.precisions[0], "threads": args.threads, "tolerance": args.tolerance,
+            "steps": args.steps, "set": list(args.set), **mode}
+
+
 def run_to(args) -> None:
     """``--run-to``: one whole run per size (the first scheme, solver and precision given), its windows printed."""
     if args.run_to <= 0.0 or args.windows < 1:
         sys.exit("bench.py: --run-to must be > 0 and --windows >= 1")
     rows = []
     for size in args.sizes:
-        cfg = {"target": size, "spacing": spacing_for(size), "run_to": args.run_to, "windows": args.windows,
-               "scheme": args.schemes[0], "solver": args.solvers[0], "precision": args.precisions[0],
-               "threads": args.threads, "tolerance": args.tolerance, "steps": args.steps, "warmup": args.warmup,
-               "set": list(args.set)}
+        cfg = single_run_config(args, size, run_to=args.run_to, windows=args.windows, warmup=args.warmup)
         r = run_config(cfg)
         rows.append(r)
         if "error" in r:
@@ -556,8 +563,7 @@ def run_to(args) -> None:
             p = w["phases_ms"]
             print(f"{w['t_from']:>7.3f} {w['t_to']:>7.3f} {w['steps']:>6} {w['ms_per_step']:>8.2f} "
                   f"{r['particles'] / w['ms_per_step'] * 1e3:>10.0f} {w['ppe_iterations']:>7.1f} "
-                  f"{w['ppe_iterations_max']:>4} {w['dt']:>9.3g} {p['neighbours']:>6.2f} {p['explicit']:>6.2f} "
-                  f"{p['ppe_assembly']:>6.2f} {p['ppe_solve']:>7.2f} {p['projection']:>6.2f} {two_core_share(w):>6}")
+                  f"{w['ppe_iterations_max']:>4} {w['dt']:>9.3g} {phase_cells(p)} {two_core_share(w):>6}")
         run, tab = r["run"], r["table_window"]
         line = (f"whole run: {run['steps']} steps to t = {run['t_reached']:.4g} s in {run['wall_s']:.1f} s, "
                 f"{run['ms_per_step']:.2f} ms/step, {run['particle_steps_per_s']:.0f} particle-steps/s")
@@ -579,11 +585,8 @@ def late(args) -> None:
     if args.late <= 0.0 or not args.state_file or len(args.sizes) != 1:
         sys.exit("bench.py: --late needs T > 0, --state-file and one size (--sizes N)")
     size = args.sizes[0]
-    cfg = {"target": size, "spacing": spacing_for(size), "late": args.late,
-           "state_file": str(Path(args.state_file).resolve()),
-           "rounds": args.repeat, "scheme": args.schemes[0], "solver": args.solvers[0],
-           "precision": args.precisions[0], "threads": args.threads, "tolerance": args.tolerance,
-           "steps": args.steps, "set": list(args.set)}
+    cfg = single_run_config(args, size, late=args.late, state_file=str(Path(args.state_file).resolve()),
+                            rounds=args.repeat)
     r = run_config(cfg)
     if "error" in r:
         sys.exit(f"bench.py --late: {r['error']}")
@@ -592,8 +595,7 @@ def late(args) -> None:
     print(f"{'round':>5} {'ms/step':>8} {'PPE it':>7} {'nbr':>6} {'expl':>6} {'asm':>6} {'solve':>7} {'proj':>6}")
     for k, w in enumerate(r["rounds_measured"]):
         p = w["phases_ms"]
-        print(f"{k:>5} {w['ms_per_step']:>8.2f} {w['ppe_iterations']:>7.1f} {p['neighbours']:>6.2f} "
-              f"{p['explicit']:>6.2f} {p['ppe_assembly']:>6.2f} {p['ppe_solve']:>7.2f} {p['projection']:>6.2f}")
+        print(f"{k:>5} {w['ms_per_step']:>8.2f} {w['ppe_iterations']:>7.1f} {phase_cells(p)}")
     write_json(Path(args.json).with_name("bench_late.json"), r)
 
 
