@@ -202,3 +202,59 @@ def test_workers_auto_and_bad_values():
         with pytest.raises(ConfigError) as exc:
             case_from_dict(data)
         assert "mps.pressure_solver.workers" in str(exc.value), bad
+
+
+def row_by_row_rank(ps) -> np.ndarray:
+    """Each particle's place in the unstaggered order the staggered one replaced: order cells row by row from the
+    floor up (two domains: domain 0 x-ascending, domain 1 x-descending, then the separator row by row), particles of
+    one cell by index (the stable counting sort); -1 for ghosts."""
+    key = ps.order_key.to_numpy()
+    nx = ps.order_shape[0]
+    rows = ps.num_order_cells // nx
+    cx, rest = key % nx, key // nx
+    if ps.two_domains:
+        s, w = int(ps.domain_split[0]), ps.separator_width
+        place = np.where(cx < s, rest * s + cx,
+                         np.where(cx >= s + w, s * rows + rest * (nx - s - w) + (nx - 1 - cx),
+                                  (nx - w) * rows + rest * w + (cx - s)))
+    else:
+        place = key.astype(np.int64)
+    listed = np.nonzero(key >= 0)[0]
+    order = listed[np.lexsort((listed, place[listed]))]
+    rank = -np.ones(len(key), np.int64)
+    rank[order] = np.arange(len(order))
+    return rank
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_staggered_rows_keep_every_coupled_pair_in_order(workers):
+    """The elimination order lists the rows of order cells in staggered pairs (ParticleSystem.staggered_place).
+    Every pair of particles the PPE couples must come in the same sequence as in the row-by-row order: then both
+    orders have the same strict lower triangle, so the same MIC(0) factor (each row's update runs over its own
+    entries in list order) and the same iterations. What the stagger buys: in row-by-row order nearly every row
+    couples to the one before it (a chain the sweeps wait on); staggered, only the rows at the pairs' ends do."""
+    from taichi_mps.simulation import Simulation
+
+    init_taichi("cpu", "f64", 2)
+    sim = Simulation(dam_break(f"mps.pressure_solver.workers={workers}"))
+    ps, _, solver = assembled(sim)
+    assert ps.two_domains == (workers == 2)
+    solver.solve()                                  # gathers the CSR in the elimination order
+    m = ps.num_ordered[None]
+    order = ps.order.to_numpy()[:m]
+    ref = row_by_row_rank(ps)
+    starts, ends = solver.row_start.to_numpy()[:m], solver.row_end.to_numpy()[:m]
+    cols = solver.col.to_numpy()
+    q = np.repeat(np.arange(m), ends - starts)
+    c = cols[np.concatenate([np.arange(a, b) for a, b in zip(starts, ends)])]
+    assert len(q) > 10 * m                          # the rows in the system couple to ~26 others each
+    assert np.array_equal(q > c, ref[order[q]] > ref[order[c]])
+    lower = q > c
+    chained = np.zeros(m, bool)
+    chained[q[lower & (c == q - 1)]] = True         # rows with an entry in the row just before
+    ref_q, ref_c = ref[order[q]], ref[order[c]]
+    ref_chained = np.zeros(m, bool)
+    ref_chained[ref_q[lower & (ref_c == ref_q - 1)]] = True
+    coupled_rows = np.unique(q)
+    before, now = ref_chained[ref[order[coupled_rows]]].mean(), chained[coupled_rows].mean()
+    assert before > 0.8 and now < 0.35, (before, now)

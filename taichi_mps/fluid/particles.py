@@ -71,18 +71,24 @@ class ParticleSystem:
         self.neighbours = ti.field(ti.i32, (n, self.max_neighbours))
         self.neighbour_count = ti.field(ti.i32, n)
         # elimination order of the pressure solve: a second counting sort on cells of size l0, rows of
-        # cells bottom to top, x fastest (17-20 % fewer MIC-PCG iterations than the search-grid order)
+        # cells bottom to top, x fastest (17-20 % fewer MIC-PCG iterations than the search-grid order), two rows
+        # at a time in staggered pairs (staggered_place)
         self.order_shape = tuple(int(math.ceil((h - l) / l0)) for l, h in zip(self.box_lo, self.box_hi))
         self.num_order_cells = int(np.prod(self.order_shape))
         self.order_count = ti.field(ti.i32, self.num_order_cells)
         self.order_start = ti.field(ti.i32, self.num_order_cells + 1)
         self.order_key = ti.field(ti.i32, n)     # the particle's order cell (row-major, x fastest)
-        self.order_sort_key = ti.field(ti.i32, n)   # two domains: the cell's place in that order (the sort key)
+        self.order_sort_key = ti.field(ti.i32, n)   # the cell's place in the elimination order (the sort key)
         # two-domain order (PCGSolver workers = 2): columns of order cells [0, s) first, then [s + w, nx), then
         # the separator [s, s + w), w = ceil(search radius / l0) columns wide, so that no row of the first
         # domain couples to a row of the second; s balances the two domains' particles
         self.two_domains = False   # set by PCGSolver (workers = 2) before the first solve
         self.separator_width = int(math.ceil(search_radius / l0 - 1e-9))
+        # rows of order cells are listed in pairs, staggered (staggered_place): coupled cells lie at most
+        # separator_width columns apart, so the stagger keeps every coupled pair in the row-by-row order's sequence
+        # (the same MIC(0) factor) and no two consecutive rows of the solve couple
+        self.stagger = self.separator_width + 1
+        self.order_rows = self.num_order_cells // self.order_shape[0]
         self.column_count = ti.field(ti.i32, self.order_shape[0])
         self.domain_split = ti.field(ti.i32, 4)    # s, rows of domain 0, of domain 1, of the separator
         self.order = ti.field(ti.i32, n)         # particle indices in elimination order
@@ -228,22 +234,49 @@ class ParticleSystem:
         return k
 
     @ti.func
+    def staggered_place(self, x, row, width):
+        """Place of order cell (x, row) among the cells of a block of columns ``width`` wide, x counted from where
+        its sweeps start, rows from the floor up (a bijection onto [0, width * rows)). Rows go in pairs (2P, 2P + 1),
+        and a pair's cells by t = x + S h (h = row - 2P, S = ``stagger``), ties row 2P first. Row-by-row order
+        would list all of row 2P first; since coupled cells lie at most S - 1 columns apart, every coupled pair
+        keeps its order (the same lower triangle, so the same MIC(0) factor and iterations), while consecutive
+        rows of the sweeps, S columns apart, no longer couple: each sweep runs two independent chains of rows and
+        the row-to-row recurrence no longer stalls it (tools/bench_sweeps.py: 12.4 to 8.4 ns per row and sweep at
+        9k particles in C)."""
+        pair = row // 2
+        place = 2 * pair * width + x
+        if 2 * pair + 1 < self.order_rows:        # the last row of an odd count has no partner: row by row
+            if row == 2 * pair:
+                place += ti.min(ti.max(x - self.stagger, 0), width)    # the partner row's cells with t < x
+            else:
+                place += ti.min(x + self.stagger + 1, width)          # row 2P's cells with t <= x + S
+        return place
+
+    @ti.func
+    def one_domain_key(self, k):
+        """Place of order cell k (row-major, x fastest) in the one-domain order: rows from the floor up, x
+        ascending, in staggered pairs (``staggered_place``)."""
+        nx = self.order_shape[0]
+        return self.staggered_place(k % nx, k // nx, nx)
+
+    @ti.func
     def two_domain_key(self, k, s):
         """Place of order cell k (row-major, x fastest) in the two-domain order with split column s: a
         bijection of [0, num_order_cells) that lists domain 0 (columns < s), domain 1 (columns >= s + w), then
-        the separator, each row by row from the floor up; inside a row domain 0 runs towards the separator (x
+        the separator, each from the floor up (the domains in staggered pairs of rows, ``staggered_place``; the
+        separator, narrower than the stagger, row by row); inside a row domain 0 runs towards the separator (x
         ascending) and domain 1 too (x descending), so that in both the separator, eliminated last, lies where the
         rows still to come lie, as in the one-domain order (the iterations this saves: two_domain.py)."""
         nx = self.order_shape[0]
         w = self.separator_width
         cx = k % nx
         rest = k // nx
-        rows = self.num_order_cells // nx
+        rows = self.order_rows
         key = 0
         if cx < s:
-            key = rest * s + cx
+            key = self.staggered_place(cx, rest, s)
         elif cx >= s + w:
-            key = s * rows + rest * (nx - s - w) + (nx - 1 - cx)
+            key = s * rows + self.staggered_place(nx - 1 - cx, rest, nx - s - w)
         else:
             key = (nx - w) * rows + rest * w + (cx - s)
         return key
@@ -291,7 +324,12 @@ class ParticleSystem:
                 self.order_sort_key[i] = key
             self.sort_by_key(self.order_sort_key, self.num_order_cells, self.order_count, self.order_start, self.order)
         else:
-            self.sort_by_key(self.order_key, self.num_order_cells, self.order_count, self.order_start, self.order)
+            for i in range(self.n):
+                key = -1
+                if self.order_key[i] >= 0:
+                    key = self.one_domain_key(self.order_key[i])
+                self.order_sort_key[i] = key
+            self.sort_by_key(self.order_sort_key, self.num_order_cells, self.order_count, self.order_start, self.order)
         self.num_ordered[None] = self.order_start[self.num_order_cells]
         if ti.static(self.two_domains):   # the rows of domain 0, domain 1 and the separator
             rows = self.num_order_cells // self.order_shape[0]

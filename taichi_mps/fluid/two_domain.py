@@ -5,7 +5,8 @@ split column s), then domain 1 (columns from s + w on), then the separator (the 
 columns between): no row of one domain couples to a row of the other, so the MIC(0) factor and both triangular
 sweeps of each domain are independent, and only the separator's rows wait for both. s balances the two domains'
 particles. Both domains are ordered row by row from the floor up, domain 0 x-ascending and domain 1 x-descending, so
-that each sweeps towards the separator (``ParticleSystem.two_domain_key``). This is MIC(0) of the same matrix in
+that each sweeps towards the separator (``ParticleSystem.two_domain_key``), the rows in staggered pairs so that no
+two consecutive rows couple (``ParticleSystem.staggered_place``: the same factor). This is MIC(0) of the same matrix in
 another order (one level of nested dissection): 6-10 % more iterations than the one-domain order at 9k-20k
 particles (33 against 31 at 9k, 42 against 38 at 20k; 30 / 34 against 31 / 33 deflated at 80k / 300k), on two cores
 instead of one. With domain 1 x-ascending like domain 0, the separator lay behind domain 1's sweep: 38, 49, 36 and
