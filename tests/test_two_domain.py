@@ -69,9 +69,7 @@ def test_two_workers_give_the_one_core_bits_and_the_direct_pressure(deflation_bl
     _, n0, n1, ns = ps.domain_split.to_numpy()
     m = ps.num_ordered[None]
     assert n0 + n1 + ns == m and min(n0, n1) > 0.9 * max(n0, n1) and ns < 0.15 * m, (n0, n1, ns)
-    cols = solver.col.to_numpy()
-    for q in range(m):                       # the CSR the last (one-core) solve gathered
-        row = cols[solver.row_start[q]:solver.row_end[q]]
+    for q, row in enumerate(gathered_rows(solver, m)):   # the CSR the last (one-core) solve gathered
         if q < n0:
             assert not np.any((row >= n0) & (row < n0 + n1)), q
         elif q < n0 + n1:
@@ -204,6 +202,14 @@ def test_workers_auto_and_bad_values():
         assert "mps.pressure_solver.workers" in str(exc.value), bad
 
 
+def gathered_rows(solver, m):
+    """The column indices of each of the m ordered rows of the solver's CSR: its strict lower part, then its strict
+    upper part (stored apart, ppe.PCGSolver.gather_rows)."""
+    cols = solver.col.to_numpy()
+    parts = [getattr(solver, name).to_numpy()[:m] for name in ("row_start", "row_mid", "row_upper", "row_end")]
+    return [np.concatenate([cols[a:b], cols[c:d]]) for a, b, c, d in zip(*parts)]
+
+
 def row_by_row_rank(ps) -> np.ndarray:
     """Each particle's place in the unstaggered order the staggered one replaced: order cells row by row from the
     floor up (two domains: domain 0 x-ascending, domain 1 x-descending, then the separator row by row), particles of
@@ -243,10 +249,9 @@ def test_staggered_rows_keep_every_coupled_pair_in_order(workers):
     m = ps.num_ordered[None]
     order = ps.order.to_numpy()[:m]
     ref = row_by_row_rank(ps)
-    starts, ends = solver.row_start.to_numpy()[:m], solver.row_end.to_numpy()[:m]
-    cols = solver.col.to_numpy()
-    q = np.repeat(np.arange(m), ends - starts)
-    c = cols[np.concatenate([np.arange(a, b) for a, b in zip(starts, ends)])]
+    rows = gathered_rows(solver, m)
+    q = np.repeat(np.arange(m), [len(r) for r in rows])
+    c = np.concatenate(rows)
     assert len(q) > 10 * m                          # the rows in the system couple to ~26 others each
     assert np.array_equal(q > c, ref[order[q]] > ref[order[c]])
     lower = q > c
@@ -258,3 +263,15 @@ def test_staggered_rows_keep_every_coupled_pair_in_order(workers):
     coupled_rows = np.unique(q)
     before, now = ref_chained[ref[order[coupled_rows]]].mean(), chained[coupled_rows].mean()
     assert before > 0.8 and now < 0.35, (before, now)
+    # the layout the sweeps stream (ppe.PCGSolver.gather_rows): in each range of rows the lower parts follow each
+    # other upwards, the upper parts downwards (each row's below the previous row's)
+    starts, mids, uppers, ends = (getattr(solver, name).to_numpy()[:m]
+                                  for name in ("row_start", "row_mid", "row_upper", "row_end"))
+    cuts = [0, m]
+    if ps.two_domains:
+        _, n0, n1, _ = ps.domain_split.to_numpy()
+        cuts = [0, n0, n0 + n1, m]
+    for lo, hi in zip(cuts[:-1], cuts[1:]):
+        assert np.array_equal(starts[lo + 1:hi], mids[lo:hi - 1])
+        assert np.array_equal(ends[lo + 1:hi], uppers[lo:hi - 1])
+        assert mids[hi - 1] <= uppers[hi - 1]

@@ -190,18 +190,22 @@ class BlockDeflation:
                 self.w_block[base] = c                         # first entry: the row's own block, A_qq
                 self.w_val[base] = ti.cast(solver.d[q], ti.f64)
                 end = base + 1
-                last_b = c                                     # the columns come in cell order: runs of a block
-                last_s = base
-                for e in range(solver.row_start[q], solver.row_end[q]):
-                    b = self.block_of[solver.col[e]]
-                    if b != last_b:
-                        last_b = b
-                        last_s = self.slot_of(base, b, end)
-                        if last_s == end:
-                            self.w_block[end] = b
-                            self.w_val[end] = 0.0
-                            end += 1
-                    self.w_val[last_s] = self.w_val[last_s] + ti.cast(solver.val[e], ti.f64)
+                last_b = c                                     # the columns come in cell order (the upper part
+                last_s = base                                  # reversed): runs of a block
+                for half in ti.static(range(2)):               # the strict lower part, then the strict upper part
+                    lo_e, hi_e = solver.row_start[q], solver.row_mid[q]
+                    if ti.static(half == 1):
+                        lo_e, hi_e = solver.row_upper[q], solver.row_end[q]
+                    for e in range(lo_e, hi_e):
+                        b = self.block_of[solver.col[e]]
+                        if b != last_b:
+                            last_b = b
+                            last_s = self.slot_of(base, b, end)
+                            if last_s == end:
+                                self.w_block[end] = b
+                                self.w_val[end] = 0.0
+                                end += 1
+                        self.w_val[last_s] = self.w_val[last_s] + ti.cast(solver.val[e], ti.f64)
                 for s in range(base, end):
                     self.first[c] = ti.min(self.first[c], self.w_block[s])
         self.w_start[m] = end

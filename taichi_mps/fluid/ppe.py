@@ -109,9 +109,13 @@ class PCGSolver:
             self.pdiag = ti.field(vec, n)      # preconditioner diagonal (f32 matrix: 1 / pinv, see factor_rows)
             self.pinv = ti.field(float, n)     # 1 / pdiag: a multiply, not a divide, on the sweeps' critical path
             self.upper_sum = ti.field(float, n)
-            self.row_start = ti.field(ti.i32, n + 1)
-            self.row_mid = ti.field(ti.i32, n)   # first entry after the diagonal
-            self.row_end = ti.field(ti.i32, n)   # one past the row's last entry
+            # a row's strict lower part is [row_start, row_mid), its strict upper part [row_upper, row_end): each
+            # range of rows (gather_rows) stores the lower parts from its start up and the upper parts from its end
+            # down, so that each sweep streams only the half it reads
+            self.row_start = ti.field(ti.i32, n)
+            self.row_mid = ti.field(ti.i32, n)     # one past the lower part's last entry
+            self.row_upper = ti.field(ti.i32, n)   # the upper part's first entry
+            self.row_end = ti.field(ti.i32, n)     # one past the upper part's last entry
             if self.eisenstat:
                 self.t = ti.field(vec, n)        # (P + L^T)^-1 p^: the search direction in x
             if self.deflate:
@@ -134,17 +138,22 @@ class PCGSolver:
     def gather_ordered_system(self, warm):
         """Copy the PPE rows into cell-ordered CSR; rows outside the system are identity rows."""
         m = self.ps.num_ordered[None]
-        self.row_start[m] = self.gather_rows(0, m, 0, warm)
+        self.gather_rows(0, m, 0, warm)
 
     @ti.func
     def gather_rows(self, lo, hi, e0, warm):
-        """Ordered rows [lo, hi) into CSR from entry e0 (the two-domain solve gathers each domain from its own
-        e0); returns one past the last entry."""
+        """Ordered rows [lo, hi) into CSR in the entries [e0, e0 + (hi - lo) max_neighbours) (the two-domain solve
+        gathers each range of rows into its own): the rows' lower parts from e0 up, in row order, their upper parts
+        from the end down, each row's below the previous row's. A sweep then reads one contiguous stream (the forward
+        sweep upwards from e0, the backward sweep, last row first, upwards from the upper parts' lowest entry) and
+        not both halves of every row: 1.2x faster sweeps at 80k particles, 1.5x at 300k (docs/performance.md). The
+        two never meet: a row has at most max_neighbours entries."""
         e = e0
+        u = e0 + (hi - lo) * self.ps.max_neighbours
         for q in range(lo, hi):
             i = self.ps.order[q]
             self.row_start[q] = e
-            self.row_mid[q] = e
+            self.row_end[q] = u
             self.d[q] = 1.0
             self.b[q] = 0.0
             self.x[q] = 0.0
@@ -153,19 +162,20 @@ class PCGSolver:
                 self.b[q] = self.f.source[i]
                 if warm:
                     self.x[q] = self.ps.pressure[i]
-                for half in ti.static(range(2)):
-                    for k in range(self.ps.neighbour_count[i]):
-                        c = self.f.coeff[i, k]
-                        if c != 0.0:
-                            col = self.ps.order_rank[self.ps.neighbours[i, k]]
-                            if (col < q) == (half == 0):
-                                self.col[e] = col
-                                self.val[e] = -c
-                                e += 1
-                    if ti.static(half == 0):
-                        self.row_mid[q] = e
-            self.row_end[q] = e
-        return e
+                for k in range(self.ps.neighbour_count[i]):
+                    c = self.f.coeff[i, k]
+                    if c != 0.0:
+                        col = self.ps.order_rank[self.ps.neighbours[i, k]]
+                        if col < q:
+                            self.col[e] = col
+                            self.val[e] = -c
+                            e += 1
+                        else:
+                            u -= 1
+                            self.col[u] = col
+                            self.val[u] = -c
+            self.row_mid[q] = e
+            self.row_upper[q] = u
 
     @ti.func
     def scatter_solution(self):
@@ -180,7 +190,9 @@ class PCGSolver:
     def row_product(self, q, v: ti.template()):
         """(A v)_q in f64 (wide.py): the diagonal's term, then the row's entries in their order."""
         s = wide(self.d[q]) * v[q]
-        for e in range(self.row_start[q], self.row_end[q]):
+        for e in range(self.row_start[q], self.row_mid[q]):
+            s += wide(self.val[e]) * v[self.col[e]]
+        for e in range(self.row_upper[q], self.row_end[q]):
             s += wide(self.val[e]) * v[self.col[e]]
         return s
 
@@ -215,7 +227,7 @@ class PCGSolver:
         """U_q = sum_{c>q} A_qc on rows [lo, hi)."""
         for q in range(lo, hi):
             u = 0.0
-            for e in range(self.row_mid[q], self.row_end[q]):
+            for e in range(self.row_upper[q], self.row_end[q]):
                 u += self.val[e]
             self.upper_sum[q] = u
 
@@ -248,7 +260,7 @@ class PCGSolver:
             for qq in range(m):   # z = (P + L^T)^-1 P z
                 q = m - 1 - qq
                 s = zero()
-                for e in range(self.row_mid[q], self.row_end[q]):
+                for e in range(self.row_upper[q], self.row_end[q]):
                     s += wide(self.val[e]) * self.z[self.col[e]]
                 self.z[q] -= s * self.pinv[q]
         else:
@@ -404,7 +416,7 @@ class PCGSolver:
                         pq_ = self.z[q] + beta * self.p[q]
                         self.p[q] = pq_
                         y = pq_
-                        for e in range(self.row_mid[q], self.row_end[q]):
+                        for e in range(self.row_upper[q], self.row_end[q]):
                             y -= wide(self.val[e]) * self.t[self.col[e]]
                         self.t[q] = y * self.pinv[q]
                         if ti.static(self.deflate):              # g = W^T t as t is produced

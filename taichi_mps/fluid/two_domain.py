@@ -275,7 +275,7 @@ class TwoDomainSolve:
             pq_ = self.s.z[q] + beta * self.s.p[q]
             self.s.p[q] = pq_
             y = pq_
-            for e in range(self.s.row_mid[q], self.s.row_end[q]):
+            for e in range(self.s.row_upper[q], self.s.row_end[q]):
                 y -= wide(self.s.val[e]) * self.s.t[self.s.col[e]]
             self.s.t[q] = y * self.s.pinv[q]
             if ti.static(self.s.deflate):
