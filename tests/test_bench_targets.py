@@ -14,6 +14,10 @@ def run(n, ms, init=0.5, first=1.5):
             "first_step_s": first}
 
 
+def whole(steps_per_s, stopped=None):
+    return {"particles": 9003, "run_to": 0.3, "run": {"particle_steps_per_s": steps_per_s}, "stopped": stopped}
+
+
 def test_exponent_of_a_power_law():
     """ms = c N^1.25 exactly: the fit gives 1.25 (to round-off)."""
     pts = [(n, 3e-4 * n ** 1.25) for n in (5000, 9000, 20000, 80000, 300000)]
@@ -23,13 +27,16 @@ def test_exponent_of_a_power_law():
 def test_verdicts():
     """9k: rounds at 900k, 600k, 500k particle-steps/s (target 800k): best meets it, the median does not;
     20k: 800k, 500k, 444k; the exponent of the fastest rounds ln(25/10)/ln(20/9) = 1.15 and of the medians
-    ln(40/15)/ln(20/9) = 1.23, both above 1.1; start-up from the rounds after the first only (the first one compiles)."""
+    ln(40/15)/ln(20/9) = 1.23, both above 1.1; start-up from the rounds after the first only (the first one compiles);
+    whole runs to 0.3 s at 850k, 700k, 750k (one that stopped and one that failed left out): in some rounds."""
     runs = {"9000": [run(9000, 10.0, first=30.0), run(9000, 15.0), run(9000, 18.0)],
             "20000": [run(20000, 25.0), run(20000, 40.0), run(20000, 45.0)],
             "80000": [{"error": ["boom"]}]}
     res = {"runs": runs,
            "precision": {"9000": {"ratio_per_round": [1.2, 1.6, 1.3], "ppe_iterations": {"f64": 28, "f32": 29}}},
-           "coupled": {"two_fluid": [{"coupling_ms": 1.0, "ms_per_step": 10.0}, {"coupling_ms": 3.0, "ms_per_step": 10.0}]}}
+           "coupled": {"two_fluid": [{"coupling_ms": 1.0, "ms_per_step": 10.0}, {"coupling_ms": 3.0, "ms_per_step": 10.0}]},
+           "whole_runs": [whole(850e3), whole(700e3), whole(750e3), whole(990e3, stopped="diverged"),
+                          {"error": ["boom"]}]}
     rows = {r["target"]: r for r in bt.verdicts(res)}
     assert rows["800k particle-steps/s at 9.0k"]["verdict"] == "in some rounds"
     assert rows["800k particle-steps/s at 9.0k"]["median"] == "600k"
@@ -43,3 +50,5 @@ def test_verdicts():
     assert (st["best"], st["verdict"]) == ("2.00 s", "met")       # the 30 s first round is left out
     assert rows["Zhang case, two_fluid: coupling <= 25% of the step"]["median"] == "20.0%"
     assert "| verdict |" in bt.table(list(rows.values()))
+    w = rows["800k particle-steps/s at 9.0k, whole run to 0.3 s"]     # the stopped and failed runs left out
+    assert (w["best"], w["median"], w["verdict"]) == ("850k", "750k", "in some rounds")

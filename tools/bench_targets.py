@@ -4,6 +4,7 @@
     python tools/bench_targets.py                  # ~10-15 min on 2 cores: 3 rounds of every measurement
     python tools/bench_targets.py --rounds 1 --no-300k   # ~3 min: a first look
     python tools/bench_targets.py --replot out/bench_targets.json   # the table again from a saved run
+    python tools/bench_targets.py --run-to 0.3     # + the 9k dam break run whole to t = 0.3 s in each round
 
 What runs (2 threads, f64, CMPS-HS, PPE to 1e-8, the dam break of cases/dam_break.yaml; each configuration in its
 own process through ``tools/bench.py``'s workers, so the figures are the ones ``tools/bench.py`` prints):
@@ -15,7 +16,10 @@ own process through ``tools/bench.py``'s workers, so the figures are the ones ``
   each round;
 * start-up: building the Simulation and the first step (``init_s`` + ``first_step_s``) at 9k in the rounds after
   the first, when the offline cache is warm;
-* the coupled Zhang case (cases/dam_break_cylinders.yaml, each model): the coupling hooks' share of the step.
+* the coupled Zhang case (cases/dam_break_cylinders.yaml, each model): the coupling hooks' share of the step;
+* with ``--run-to T``: the 9k dam break from the start to t = T s in each round (``tools/bench.py --run-to``), its
+  whole-run throughput judged against the 9k target too. The table's steps are the column's first ones, still on
+  its lattice; a user's run spends most of its steps after that, where the PPE takes more iterations.
 
 A target is *met* when the median over rounds meets it, *in some rounds* when only the best round does. The
 table gives best and median; the JSON (``--json``, default out/bench_targets.json) every round.
@@ -30,7 +34,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tools"))
-from bench import fit_exponent, fluid_config, precision_config, run_config, write_json  # noqa: E402
+from bench import fit_exponent, fluid_config, precision_config, run_config, spacing_for, write_json  # noqa: E402
 
 THROUGHPUT = {9000: 800e3, 20000: 700e3, 80000: 500e3}   # particle-steps/s the issue asks for, by target size
 EXPONENT_SIZES = (5000, 9000, 20000, 80000, 300000)
@@ -73,6 +77,12 @@ def verdicts(res: dict) -> list[dict]:
         rows.append({"target": f"cost per step ~ N^k, k <= {MAX_EXPONENT} ({sizes[0] / 1e3:.0f}k-{sizes[-1] / 1e3:.0f}k)",
                      "best": f"k = {k_best:.2f} (fastest rounds)", "median": f"k = {k_med:.2f}",
                      "verdict": judge(k_best <= MAX_EXPONENT, k_med <= MAX_EXPONENT)})
+    whole = [r for r in res.get("whole_runs", []) if "error" not in r and r.get("stopped") is None]
+    if whole:
+        goal = THROUGHPUT[9000]
+        rows.append(target_row(f"{goal / 1e3:.0f}k particle-steps/s at {whole[0]['particles'] / 1e3:.1f}k, whole run "
+                               f"to {whole[0]['run_to']:g} s", [r["run"]["particle_steps_per_s"] for r in whole], max,
+                               lambda v: v >= goal, lambda v: f"{v / 1e3:.0f}k"))
     for size, race in res.get("precision", {}).items():
         target = f"f32 >= {MIN_F32_SPEEDUP}x f64 at {int(size) / 1e3:.0f}k"
         if "error" in race:
@@ -99,10 +109,25 @@ def verdicts(res: dict) -> list[dict]:
     return rows
 
 
-def measure(rounds: int, with_300k: bool, steps: int, warmup: int, log=print) -> dict:
+def whole_run_config(run_to: float, steps: int, warmup: int) -> dict:
+    """The 9k dam break from the start to t = ``run_to`` s (``tools/bench.py``'s ``worker_run_to``)."""
+    return {"target": 9000, "spacing": spacing_for(9000), "scheme": "cmps-hs", "solver": "pcg", "precision": "f64",
+            "threads": 2, "tolerance": 1e-8, "steps": steps, "set": [], "run_to": run_to, "windows": 3,
+            "warmup": warmup}
+
+
+def measure(rounds: int, with_300k: bool, steps: int, warmup: int, log=print, run_to: float = 0.0) -> dict:
     sizes = [s for s in EXPONENT_SIZES if with_300k or s < 300000]
     runs = {str(s): [] for s in sizes}
+    whole_runs = []
     for k in range(rounds):
+        if run_to > 0.0:
+            r = run_config(whole_run_config(run_to, steps, warmup))
+            whole_runs.append(r)
+            log(f"round {k + 1}/{rounds}  whole run to {run_to:g} s: " + (f"ERROR {r['error']}" if "error" in r else
+                f"{r['run']['steps']} steps, {r['run']['particle_steps_per_s'] / 1e3:.0f}k particle-steps/s "
+                f"({r['run'].get('throughput_vs_table', float('nan')):.2f}x the table's steps in the same run)"
+                + (f", stopped: {r['stopped']}" if r.get("stopped") else "")))
         for s in sizes:
             big = s >= 150000
             r = run_config(fluid_config(s, scheme="cmps-hs", solver="pcg", steps=5 if big else steps,
@@ -129,7 +154,7 @@ def measure(rounds: int, with_300k: bool, steps: int, warmup: int, log=print) ->
             coupled[m].append(r)
             log(f"coupled {m} round {k + 1}: " + (f"ERROR {r['error']}" if "error" in r else
                 f"{r['ms_per_step']:.2f} ms/step, coupling {r['coupling_ms']:.2f} ms"))
-    return {"rounds": rounds, "runs": runs, "precision": precision, "coupled": coupled}
+    return {"rounds": rounds, "runs": runs, "precision": precision, "coupled": coupled, "whole_runs": whole_runs}
 
 
 def table(rows) -> str:
@@ -145,6 +170,8 @@ def main():
     ap.add_argument("--no-300k", action="store_true", help="leave out 300k particles (exponent over 5k-80k)")
     ap.add_argument("--steps", type=int, default=30)
     ap.add_argument("--warmup", type=int, default=30)
+    ap.add_argument("--run-to", type=float, default=0.0, metavar="T",
+                    help="also run the 9k dam break whole to t = T s in each round (default: off)")
     ap.add_argument("--replot", help="a saved JSON of this tool: print its table, measure nothing")
     ap.add_argument("--json", default=str(ROOT / "out" / "bench_targets.json"))
     args = ap.parse_args()
@@ -153,7 +180,8 @@ def main():
     if args.replot:
         res = json.loads(Path(args.replot).read_text())
     else:
-        res = measure(args.rounds, not args.no_300k, args.steps, args.warmup, log=lambda s: print(s, flush=True))
+        res = measure(args.rounds, not args.no_300k, args.steps, args.warmup, log=lambda s: print(s, flush=True),
+                      run_to=args.run_to)
     rows = verdicts(res)
     res["verdicts"] = rows
     print(table(rows))
