@@ -15,7 +15,8 @@ def run(n, ms, init=0.5, first=1.5):
 
 
 def whole(steps_per_s, stopped=None):
-    return {"particles": 9003, "run_to": 0.3, "run": {"particle_steps_per_s": steps_per_s}, "stopped": stopped}
+    return {"particles": 9003, "run_to": 0.3, "set": [], "stopped": stopped,
+            "run": {"particle_steps_per_s": steps_per_s, "t_reached": 0.1 if stopped else 0.3}}
 
 
 def test_exponent_of_a_power_law():
@@ -28,7 +29,8 @@ def test_verdicts():
     """9k: rounds at 900k, 600k, 500k particle-steps/s (target 800k): best meets it, the median does not;
     20k: 800k, 500k, 444k; the exponent of the fastest rounds ln(25/10)/ln(20/9) = 1.15 and of the medians
     ln(40/15)/ln(20/9) = 1.23, both above 1.1; start-up from the rounds after the first only (the first one compiles);
-    whole runs to 0.3 s at 850k, 700k, 750k (one that stopped and one that failed left out): in some rounds."""
+    whole runs to 0.3 s at 850k, 700k, 750k (one that diverged, named in the row, and one that failed left out): in
+    some rounds; all diverged: not measured."""
     runs = {"9000": [run(9000, 10.0, first=30.0), run(9000, 15.0), run(9000, 18.0)],
             "20000": [run(20000, 25.0), run(20000, 40.0), run(20000, 45.0)],
             "80000": [{"error": ["boom"]}]}
@@ -50,5 +52,8 @@ def test_verdicts():
     assert (st["best"], st["verdict"]) == ("2.00 s", "met")       # the 30 s first round is left out
     assert rows["Zhang case, two_fluid: coupling <= 25% of the step"]["median"] == "20.0%"
     assert "| verdict |" in bt.table(list(rows.values()))
-    w = rows["800k particle-steps/s at 9.0k, whole run to 0.3 s"]     # the stopped and failed runs left out
-    assert (w["best"], w["median"], w["verdict"]) == ("850k", "750k", "in some rounds")
+    w = rows["800k particle-steps/s at 9.0k, whole run to 0.3 s (1 of 4 runs diverged, at t = 0.100 s)"]
+    assert (w["best"], w["median"], w["verdict"]) == ("850k", "750k", "in some rounds")   # the failed run left out
+    res["whole_runs"] = [whole(990e3, stopped="diverged")]
+    w = [r for r in bt.verdicts(res) if "whole run" in r["target"]]
+    assert len(w) == 1 and w[0]["verdict"] == "not measured" and "1 of 1 runs diverged" in w[0]["target"]

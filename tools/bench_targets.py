@@ -19,7 +19,10 @@ own process through ``tools/bench.py``'s workers, so the figures are the ones ``
 * the coupled Zhang case (cases/dam_break_cylinders.yaml, each model): the coupling hooks' share of the step;
 * with ``--run-to T``: the 9k dam break from the start to t = T s in each round (``tools/bench.py --run-to``), its
   whole-run throughput judged against the 9k target too. The table's steps are the column's first ones, still on
-  its lattice; a user's run spends most of its steps after that, where the PPE takes more iterations.
+  its lattice; a user's run spends most of its steps after that, where the PPE takes more iterations. The 9k
+  column is 117 l0 deep, where the default CMPS gradient diverges in some runs (README "Resolution of a deep
+  column"): a run that diverges gives no figure, and the row says when it diverged; ``--run-to-set KEY=VALUE``
+  sets the whole runs' case (``mps.gradient=standard`` held to 1 s in the one 9k run tried to 1 s).
 
 A target is *met* when the median over rounds meets it, *in some rounds* when only the best round does. The
 table gives best and median; the JSON (``--json``, default out/bench_targets.json) every round.
@@ -77,12 +80,20 @@ def verdicts(res: dict) -> list[dict]:
         rows.append({"target": f"cost per step ~ N^k, k <= {MAX_EXPONENT} ({sizes[0] / 1e3:.0f}k-{sizes[-1] / 1e3:.0f}k)",
                      "best": f"k = {k_best:.2f} (fastest rounds)", "median": f"k = {k_med:.2f}",
                      "verdict": judge(k_best <= MAX_EXPONENT, k_med <= MAX_EXPONENT)})
-    whole = [r for r in res.get("whole_runs", []) if "error" not in r and r.get("stopped") is None]
-    if whole:
+    ran = [r for r in res.get("whole_runs", []) if "error" not in r]
+    if ran:   # a run that diverged is no throughput figure: it says how far it got instead
         goal = THROUGHPUT[9000]
-        rows.append(target_row(f"{goal / 1e3:.0f}k particle-steps/s at {whole[0]['particles'] / 1e3:.1f}k, whole run "
-                               f"to {whole[0]['run_to']:g} s", [r["run"]["particle_steps_per_s"] for r in whole], max,
-                               lambda v: v >= goal, lambda v: f"{v / 1e3:.0f}k"))
+        held = [r for r in ran if r.get("stopped") is None]
+        sets = "".join(f", {x}" for x in ran[0].get("set", []))
+        target = f"{goal / 1e3:.0f}k particle-steps/s at {ran[0]['particles'] / 1e3:.1f}k, whole run to {ran[0]['run_to']:g} s{sets}"
+        if len(held) < len(ran):
+            target += f" ({len(ran) - len(held)} of {len(ran)} runs diverged, at t = " + \
+                ", ".join(f"{r['run']['t_reached']:.3f}" for r in ran if r.get("stopped") is not None) + " s)"
+        if held:
+            rows.append(target_row(target, [r["run"]["particle_steps_per_s"] for r in held], max,
+                                   lambda v: v >= goal, lambda v: f"{v / 1e3:.0f}k"))
+        else:
+            rows.append({"target": target, "best": "-", "median": "-", "verdict": "not measured"})
     for size, race in res.get("precision", {}).items():
         target = f"f32 >= {MIN_F32_SPEEDUP}x f64 at {int(size) / 1e3:.0f}k"
         if "error" in race:
@@ -109,20 +120,22 @@ def verdicts(res: dict) -> list[dict]:
     return rows
 
 
-def whole_run_config(run_to: float, steps: int, warmup: int) -> dict:
-    """The 9k dam break from the start to t = ``run_to`` s (``tools/bench.py``'s ``worker_run_to``)."""
+def whole_run_config(run_to: float, steps: int, warmup: int, sets=()) -> dict:
+    """The 9k dam break from the start to t = ``run_to`` s (``tools/bench.py``'s ``worker_run_to``), with the case
+    overrides ``sets``."""
     return {"target": 9000, "spacing": spacing_for(9000), "scheme": "cmps-hs", "solver": "pcg", "precision": "f64",
-            "threads": 2, "tolerance": 1e-8, "steps": steps, "set": [], "run_to": run_to, "windows": 3,
+            "threads": 2, "tolerance": 1e-8, "steps": steps, "set": list(sets), "run_to": run_to, "windows": 3,
             "warmup": warmup}
 
 
-def measure(rounds: int, with_300k: bool, steps: int, warmup: int, log=print, run_to: float = 0.0) -> dict:
+def measure(rounds: int, with_300k: bool, steps: int, warmup: int, log=print, run_to: float = 0.0,
+            run_to_set=()) -> dict:
     sizes = [s for s in EXPONENT_SIZES if with_300k or s < 300000]
     runs = {str(s): [] for s in sizes}
     whole_runs = []
     for k in range(rounds):
         if run_to > 0.0:
-            r = run_config(whole_run_config(run_to, steps, warmup))
+            r = run_config(whole_run_config(run_to, steps, warmup, run_to_set))
             whole_runs.append(r)
             log(f"round {k + 1}/{rounds}  whole run to {run_to:g} s: " + (f"ERROR {r['error']}" if "error" in r else
                 f"{r['run']['steps']} steps, {r['run']['particle_steps_per_s'] / 1e3:.0f}k particle-steps/s "
@@ -172,6 +185,9 @@ def main():
     ap.add_argument("--warmup", type=int, default=30)
     ap.add_argument("--run-to", type=float, default=0.0, metavar="T",
                     help="also run the 9k dam break whole to t = T s in each round (default: off)")
+    ap.add_argument("--run-to-set", action="append", default=[], metavar="KEY=VALUE",
+                    help="a case override for the --run-to runs only (repeatable); the 9k column is 117 l0 deep, "
+                         "where the default gradient diverges in some runs (README 'Resolution of a deep column')")
     ap.add_argument("--replot", help="a saved JSON of this tool: print its table, measure nothing")
     ap.add_argument("--json", default=str(ROOT / "out" / "bench_targets.json"))
     args = ap.parse_args()
@@ -181,7 +197,7 @@ def main():
         res = json.loads(Path(args.replot).read_text())
     else:
         res = measure(args.rounds, not args.no_300k, args.steps, args.warmup, log=lambda s: print(s, flush=True),
-                      run_to=args.run_to)
+                      run_to=args.run_to, run_to_set=args.run_to_set)
     rows = verdicts(res)
     res["verdicts"] = rows
     print(table(rows))
