@@ -240,9 +240,10 @@ class ParticleSystem:
         and a pair's cells by t = x + S h (h = row - 2P, S = ``stagger``), ties row 2P first. Row-by-row order
         would list all of row 2P first; since coupled cells lie at most S - 1 columns apart, every coupled pair
         keeps its order (the same lower triangle, so the same MIC(0) factor and iterations), while consecutive
-        rows of the sweeps, S columns apart, no longer couple: each sweep runs two independent chains of rows and
-        the row-to-row recurrence no longer stalls it (tools/bench_sweeps.py: 12.4 to 8.4 ns per row and sweep at
-        9k particles in C)."""
+        rows of the sweeps, S columns apart where both rows of a pair have cells, do not couple: each sweep runs two
+        independent chains of rows and the row-to-row recurrence no longer stalls it (tools/bench_sweeps.py: 12.4 to
+        8.4 ns per row and sweep at 9k particles in C). Only the first and last S cells of a pair's rows, and the
+        particles sharing a cell, still follow a row they couple to."""
         pair = row // 2
         place = 2 * pair * width + x
         if 2 * pair + 1 < self.order_rows:        # the last row of an odd count has no partner: row by row
@@ -317,22 +318,18 @@ class ParticleSystem:
                         best = s
                     left += self.column_count[s]
                 self.domain_split[0] = best
-            for i in range(self.n):
-                key = -1
-                if self.order_key[i] >= 0:
+        for i in range(self.n):          # the cells' places in the order: the sort keys
+            key = -1
+            if self.order_key[i] >= 0:
+                if ti.static(self.two_domains):
                     key = self.two_domain_key(self.order_key[i], self.domain_split[0])
-                self.order_sort_key[i] = key
-            self.sort_by_key(self.order_sort_key, self.num_order_cells, self.order_count, self.order_start, self.order)
-        else:
-            for i in range(self.n):
-                key = -1
-                if self.order_key[i] >= 0:
+                else:
                     key = self.one_domain_key(self.order_key[i])
-                self.order_sort_key[i] = key
-            self.sort_by_key(self.order_sort_key, self.num_order_cells, self.order_count, self.order_start, self.order)
+            self.order_sort_key[i] = key
+        self.sort_by_key(self.order_sort_key, self.num_order_cells, self.order_count, self.order_start, self.order)
         self.num_ordered[None] = self.order_start[self.num_order_cells]
         if ti.static(self.two_domains):   # the rows of domain 0, domain 1 and the separator
-            rows = self.num_order_cells // self.order_shape[0]
+            rows = self.order_rows
             s = self.domain_split[0]
             n01 = self.order_start[(self.order_shape[0] - self.separator_width) * rows]
             self.domain_split[1] = self.order_start[s * rows]
