@@ -22,7 +22,7 @@ own process through ``tools/bench.py``'s workers, so the figures are the ones ``
   its lattice; a user's run spends most of its steps after that, where the PPE takes more iterations. The 9k
   column is 117 l0 deep, where the default CMPS gradient diverges in some runs (README "Resolution of a deep
   column"): a run that diverges gives no figure, and the row says when it diverged; ``--run-to-set KEY=VALUE``
-  sets the whole runs' case (``mps.gradient=standard`` held to 1 s in the one 9k run tried to 1 s).
+  sets the whole runs' case (``mps.gradient=standard`` held to 1 s in both 9k runs tried to 1 s).
 
 A target is *met* when the median over rounds meets it, *in some rounds* when only the best round does. The
 table gives best and median; the JSON (``--json``, default out/bench_targets.json) every round.
