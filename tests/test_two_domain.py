@@ -254,14 +254,12 @@ def test_staggered_rows_keep_every_coupled_pair_in_order(workers):
     c = np.concatenate(rows)
     assert len(q) > 10 * m                          # the rows in the system couple to ~26 others each
     assert np.array_equal(q > c, ref[order[q]] > ref[order[c]])
-    lower = q > c
-    chained = np.zeros(m, bool)
-    chained[q[lower & (c == q - 1)]] = True         # rows with an entry in the row just before
-    ref_q, ref_c = ref[order[q]], ref[order[c]]
-    ref_chained = np.zeros(m, bool)
-    ref_chained[ref_q[lower & (ref_c == ref_q - 1)]] = True
-    coupled_rows = np.unique(q)
-    before, now = ref_chained[ref[order[coupled_rows]]].mean(), chained[coupled_rows].mean()
+
+    def chained_share(rq, rc):
+        """The share of the coupled rows (numbered rq) with an entry in the row just before."""
+        return len(np.unique(rq[rc == rq - 1])) / len(np.unique(rq))
+
+    before, now = chained_share(ref[order[q]], ref[order[c]]), chained_share(q, c)
     assert before > 0.8 and now < 0.35, (before, now)
     # the layout the sweeps stream (ppe.PCGSolver.gather_rows): in each range of rows the lower parts follow each
     # other upwards, the upper parts downwards (each row's below the previous row's)

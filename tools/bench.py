@@ -13,7 +13,7 @@
     python tools/bench.py --sizes 80000 --solvers pcg amg --schemes cmps-hs        # AMG against MIC(0)-PCG
     python tools/bench.py --precisions f64 f32 --repeat 2                          # separate processes
     python tools/bench.py --precision-race --sizes 9000 --repeat 6                 # f64/f32 in one process
-    python tools/bench.py --run-to 1.0 --sizes 9000 --set mps.gradient_background=smoothed   # a whole run, by
+    python tools/bench.py --run-to 1.0 --sizes 9000 --set mps.gradient=standard   # a whole run, by
                                                # windows of simulated time, against the first steps' figure
     python tools/bench.py --late 0.3 --state-file out/late_9k.npz --sizes 9000 --repeat 3   # steps from one
                                                # saved late state (made once, then shared by every checkout)

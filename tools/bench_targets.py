@@ -37,7 +37,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tools"))
-from bench import fit_exponent, fluid_config, precision_config, run_config, spacing_for, write_json  # noqa: E402
+from bench import fit_exponent, fluid_config, precision_config, run_config, write_json  # noqa: E402
 
 THROUGHPUT = {9000: 800e3, 20000: 700e3, 80000: 500e3}   # particle-steps/s the issue asks for, by target size
 EXPONENT_SIZES = (5000, 9000, 20000, 80000, 300000)
@@ -123,9 +123,8 @@ def verdicts(res: dict) -> list[dict]:
 def whole_run_config(run_to: float, steps: int, warmup: int, sets=()) -> dict:
     """The 9k dam break from the start to t = ``run_to`` s (``tools/bench.py``'s ``worker_run_to``), with the case
     overrides ``sets``."""
-    return {"target": 9000, "spacing": spacing_for(9000), "scheme": "cmps-hs", "solver": "pcg", "precision": "f64",
-            "threads": 2, "tolerance": 1e-8, "steps": steps, "set": list(sets), "run_to": run_to, "windows": 3,
-            "warmup": warmup}
+    return {**fluid_config(9000, scheme="cmps-hs", solver="pcg", steps=steps, warmup=warmup, threads=2, tolerance=1e-8,
+                           sets=sets), "run_to": run_to, "windows": 3}
 
 
 def measure(rounds: int, with_300k: bool, steps: int, warmup: int, log=print, run_to: float = 0.0,

@@ -192,11 +192,9 @@ class BlockDeflation:
                 end = base + 1
                 last_b = c                                     # the columns come in cell order (the upper part
                 last_s = base                                  # reversed): runs of a block
-                for half in ti.static(range(2)):               # the strict lower part, then the strict upper part
-                    lo_e, hi_e = solver.row_start[q], solver.row_mid[q]
-                    if ti.static(half == 1):
-                        lo_e, hi_e = solver.row_upper[q], solver.row_end[q]
-                    for e in range(lo_e, hi_e):
+                for part in ti.static(range(2)):               # the strict lower part, then the strict upper part
+                    r = solver.row_part(q, part)
+                    for e in range(r[0], r[1]):
                         b = self.block_of[solver.col[e]]
                         if b != last_b:
                             last_b = b

@@ -286,12 +286,16 @@ class ParticleSystem:
     def build_elimination_order(self):
         """Order of the pressure solve: counting sort of the non-ghost particles on l0-sized cells (two domains and
         a separator with ``two_domains``: the split column from the particles' column counts, then the cells'
-        places in that order as the keys)."""
+        places in that order as the keys; one domain: the keys in the same pass as the cells)."""
         for i in range(self.n):
             self.order_key[i] = -1
             self.order_rank[i] = -1
+            self.order_sort_key[i] = -1
             if self.type[i] != GHOST:
-                self.order_key[i] = self.order_cell(self.pos[i])
+                k = self.order_cell(self.pos[i])
+                self.order_key[i] = k
+                if ti.static(not self.two_domains):
+                    self.order_sort_key[i] = self.one_domain_key(k)
         if ti.static(self.two_domains):
             nx = self.order_shape[0]
             w = self.separator_width
@@ -318,14 +322,9 @@ class ParticleSystem:
                         best = s
                     left += self.column_count[s]
                 self.domain_split[0] = best
-        for i in range(self.n):          # the cells' places in the order: the sort keys
-            key = -1
-            if self.order_key[i] >= 0:
-                if ti.static(self.two_domains):
-                    key = self.two_domain_key(self.order_key[i], self.domain_split[0])
-                else:
-                    key = self.one_domain_key(self.order_key[i])
-            self.order_sort_key[i] = key
+            for i in range(self.n):      # the cells' places in the order, once s is known: the sort keys
+                if self.order_key[i] >= 0:
+                    self.order_sort_key[i] = self.two_domain_key(self.order_key[i], self.domain_split[0])
         self.sort_by_key(self.order_sort_key, self.num_order_cells, self.order_count, self.order_start, self.order)
         self.num_ordered[None] = self.order_start[self.num_order_cells]
         if ti.static(self.two_domains):   # the rows of domain 0, domain 1 and the separator

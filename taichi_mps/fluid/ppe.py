@@ -187,13 +187,22 @@ class PCGSolver:
                 self.ps.pressure[i] = ti.cast(self.x[q], float)
 
     @ti.func
+    def row_part(self, q, part: ti.template()) -> ti.types.vector(2, ti.i32):
+        """[first, last + 1) of row q's entries in its strict lower part (part 0) or strict upper part (1): the two
+        are stored apart (``gather_rows``)."""
+        out = ti.Vector([self.row_start[q], self.row_mid[q]])
+        if ti.static(part == 1):
+            out = ti.Vector([self.row_upper[q], self.row_end[q]])
+        return out
+
+    @ti.func
     def row_product(self, q, v: ti.template()):
         """(A v)_q in f64 (wide.py): the diagonal's term, then the row's entries in their order."""
         s = wide(self.d[q]) * v[q]
-        for e in range(self.row_start[q], self.row_mid[q]):
-            s += wide(self.val[e]) * v[self.col[e]]
-        for e in range(self.row_upper[q], self.row_end[q]):
-            s += wide(self.val[e]) * v[self.col[e]]
+        for part in ti.static(range(2)):
+            r = self.row_part(q, part)
+            for e in range(r[0], r[1]):
+                s += wide(self.val[e]) * v[self.col[e]]
         return s
 
     @ti.func
