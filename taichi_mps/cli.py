@@ -1,19 +1,58 @@
 """Command line: ``taichi-mps run CASE.yaml``, ``taichi-mps validate CASE.yaml``, ``taichi-mps frames RUN_DIR``,
-``taichi-mps report RUN_DIR ... -o REPORT_DIR``.
+``taichi-mps report RUN_DIR ... -o REPORT_DIR``, ``taichi-mps sweep GRID.yaml``, ``taichi-mps stability``,
+``taichi-mps --version``.
 
-Exit codes: 0 done, 1 the run failed (diverged), 2 bad input (case, override, checkpoint, output folder),
-3 the output could not be written (permissions, disk full), 130 interrupted.
+Exit codes: 0 done, 1 the run failed (diverged; for ``sweep``: a case failed), 2 bad input (case, override,
+checkpoint, output folder, grid file, a missing optional extra), 3 the output could not be written (permissions,
+disk full), 130 interrupted.
 """
 from __future__ import annotations
 
 import argparse
 import sys
 
+from . import __version__
 from .config import ConfigError, dump_case, load_case
+
+EXIT_CODES = """exit codes:
+  0    done
+  1    the run diverged (the log names the time, the figure and the key to change); sweep: some case failed
+  2    bad input: case file, --set, checkpoint, output folder (taken or held by a running run), grid file,
+       a missing optional extra; nothing is written
+  3    the output could not be written (permissions, disk full); checkpoints already written stay valid
+  130  interrupted (Ctrl-C, SIGTERM, SIGHUP); in the time loop the state is saved (continue with --restart)
+"""
+
+EPILOG = """examples:
+  taichi-mps validate cases/dam_break.yaml                        # check a case, run nothing
+  taichi-mps run cases/dam_break.yaml -o out/db                   # run it
+  taichi-mps run cases/dam_break.yaml -o out/db_std --set mps.scheme=standard --set time.end=0.5
+  taichi-mps report out/db out/db_std -o out/compare              # figures and a table comparing runs
+  taichi-mps frames out/db --color-by velocity                    # re-render the frames of a run
+  taichi-mps sweep tools/sweep_tiny.yaml                          # a grid of cases (extra: sweep)
+  taichi-mps stability --quick                                    # the stability map, a small subset
+  taichi-mps COMMAND --help                                       # the options of one command
+
+""" + EXIT_CODES + """
+docs: README.md, docs/cli.md (commands, output folder), docs/case-file.md (every key of a case)
+"""
+
+RUN_EPILOG = """examples:
+  taichi-mps run cases/dam_break.yaml                             # into output.dir of the case
+  taichi-mps run cases/dam_break.yaml -o out/db --set time.end=0.5 --set mps.scheme=standard
+  taichi-mps run cases/dam_break_cylinders.yaml -o out/two_fluid --set coupling.model=two_fluid
+  taichi-mps run cases/dam_break.yaml --restart out/db/checkpoints/checkpoint_step000001234.npz
+                                                                  # continue a run from its checkpoint
+  taichi-mps run cases/dam_break.yaml -o out/db --overwrite       # replace that folder's earlier run
+
+""" + EXIT_CODES
 
 
 def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="taichi-mps", description="MPS (CMPS-HS) + DEM solid-liquid simulator")
+    raw = argparse.RawDescriptionHelpFormatter
+    p = argparse.ArgumentParser(prog="taichi-mps", description="MPS (CMPS-HS) + DEM solid-liquid simulator",
+                                epilog=EPILOG, formatter_class=raw)
+    p.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
     sub = p.add_subparsers(dest="command", required=True)
     common = argparse.ArgumentParser(add_help=False)
     common.add_argument("case", help="YAML case file")
@@ -21,7 +60,8 @@ def _parser() -> argparse.ArgumentParser:
                         help="override a case key, e.g. --set mps.scheme=standard --set time.end=0.5")
     common.add_argument("--arch", choices=["cpu", "cuda", "vulkan"], help="override backend.arch")
     common.add_argument("--threads", type=int, help="override backend.threads (CPU)")
-    run = sub.add_parser("run", parents=[common], help="run a case")
+    run = sub.add_parser("run", parents=[common], help="run a case", description="Run a case.",
+                         epilog=RUN_EPILOG, formatter_class=raw)
     run.add_argument("-o", "--output", help="output folder (default: output.dir of the case)")
     run.add_argument("--restart", metavar="CHECKPOINT", help="continue from a checkpoint .npz")
     run.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -37,7 +77,24 @@ def _parser() -> argparse.ArgumentParser:
     rep.add_argument("--color-by", default="velocity", choices=["velocity", "pressure", "number_density"],
                      help="field that colours the liquid in snapshots.png (default velocity)")
     rep.add_argument("--times", default="0.1,0.3,0.5", help="snapshot times [s], comma-separated (default 0.1,0.3,0.5)")
+    _add_study_parsers(sub)
     return p
+
+
+def _add_study_parsers(sub) -> None:
+    """``taichi-mps sweep`` and ``taichi-mps stability`` (taichi_mps/studies/; also tools/sweep.py and
+    tools/stability.py)."""
+    from .studies import stability, sweep
+
+    sw = sub.add_parser("sweep", help="run a grid of cases on dask.distributed, resumable (extra: sweep)",
+                        description="Run a grid of cases (GRID.yaml), one process per case, on dask.distributed; "
+                                    "resumable. Grid format: docs/report-and-sweep.md.",
+                        epilog=sweep.EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
+    sweep.add_arguments(sw)
+    st = sub.add_parser("stability", help="the stability map: small scenes across the extremes, judged by invariants",
+                        description=stability.__doc__.split("\n\n")[0] + " Scenes and axes: docs/stability.md.",
+                        epilog=stability.EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
+    stability.add_arguments(st)
 
 
 def _add_frames_parser(sub) -> None:
@@ -81,6 +138,12 @@ def _main(argv: list[str] | None = None) -> int:
     if args.command == "report":
         from .io.report import main as report_main
         return report_main(args)
+    if args.command == "sweep":
+        from .studies import sweep
+        return sweep.run(args)
+    if args.command == "stability":
+        from .studies import stability
+        return stability.run(args)
     overrides = list(args.overrides)
     if args.arch:
         overrides.append(f"backend.arch={args.arch}")

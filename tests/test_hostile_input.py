@@ -394,12 +394,9 @@ def test_output_through_a_dangling_symlink_is_named(tmp_path):
 
 
 def _sweep_module():
-    import importlib.util
+    from taichi_mps.studies import sweep
 
-    spec = importlib.util.spec_from_file_location("taichi_mps_sweep_hostile", CASES_DIR.parent / "tools" / "sweep.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return sweep
 
 
 @pytest.mark.parametrize("extra, words", [

@@ -1,4 +1,4 @@
-"""Stability invariants (issue 9; taichi_mps/invariants.py, the scenes of tools/stability.py).
+"""Stability invariants (taichi_mps/invariants.py, the scenes of taichi-mps stability).
 
 Each invariant function is tested on a constructed bad state (so that it can fail), then a subset of the
 stability map: fluid only (splash, both schemes), solids only (touching at start with k_n high and e = 0.05;
@@ -177,7 +177,8 @@ def test_past_the_stable_courant_number_the_run_stops_naming_time_courant(tmp_pa
 
 
 def test_the_map_tool_records_a_point_that_does_not_finish(tmp_path):
-    """tools/stability.py: a point cut off by --timeout is a 'timeout' row; the map is still written (exit 0)."""
+    """taichi-mps stability (and the older tools/stability.py): a point cut off by --timeout is a 'timeout' row;
+    the map is still written (exit 0); --only matching nothing is exit 2, writing nothing."""
     import csv
     import subprocess
     import sys
@@ -186,8 +187,9 @@ def test_the_map_tool_records_a_point_that_does_not_finish(tmp_path):
     from helpers import ENV
 
     tool = Path(__file__).resolve().parents[1] / "tools" / "stability.py"
-    proc = subprocess.run([sys.executable, str(tool), "--quick", "--only", "impact/speed=5", "--timeout", "0.5",
-                           "-o", str(tmp_path)], env=ENV, capture_output=True, text=True, timeout=120)
+    proc = subprocess.run([sys.executable, "-m", "taichi_mps", "stability", "--quick", "--only", "impact/speed=5",
+                           "--timeout", "0.5", "-o", str(tmp_path)], env=ENV, capture_output=True, text=True,
+                          timeout=120)
     assert proc.returncode == 0, proc.stderr
     rows = list(csv.DictReader(open(tmp_path / "stability.csv")))
     assert [(r["label"], r["status"]) for r in rows] == [("impact/speed=5/DEM", "timeout")]

@@ -1,9 +1,9 @@
-"""tools/sweep.py: a LocalCluster on tiny cases (table rows, columns, statuses, a failed case recorded with
-its error), resuming after the sweep is killed part-way, grid-file errors and the Pareto front."""
+"""taichi-mps sweep (taichi_mps/studies/sweep.py): a LocalCluster on tiny cases (table rows, columns, statuses,
+a failed case recorded with its error), resuming after the sweep is killed part-way, grid-file errors and the
+Pareto front."""
 from __future__ import annotations
 
 import csv
-import importlib.util
 import json
 import os
 import signal
@@ -14,20 +14,12 @@ from pathlib import Path
 
 import pytest
 
+from taichi_mps.studies import sweep
+
 REPO = Path(__file__).resolve().parents[1]
-SWEEP = REPO / "tools" / "sweep.py"
+SWEEP_CLI = [sys.executable, "-m", "taichi_mps", "sweep"]
 pytest.importorskip("dask.distributed")
 pytest.importorskip("pyarrow")
-
-
-def _load():
-    spec = importlib.util.spec_from_file_location("taichi_mps_sweep", SWEEP)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
-
-
-sweep = _load()
 BASE = "time.start=-0.01, time.end=0.02, output.interval=0.01, output.frames.enabled=false, output.vtu=false, backend.threads=1"
 
 
@@ -94,7 +86,7 @@ def test_killed_sweep_resumes(tmp_path):
     grid = REPO / "tools" / "sweep_tiny.yaml"
     out = tmp_path / "sw"
     first, second = "l0=0.0025_model=two_fluid", "l0=0.0025_model=overlap_mixed"
-    proc = subprocess.Popen([sys.executable, str(SWEEP), str(grid), "-o", str(out), "--workers", "1"],
+    proc = subprocess.Popen([*SWEEP_CLI, str(grid), "-o", str(out), "--workers", "1"],
                             env=_env(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, start_new_session=True)
     rec = out / "records" / f"{first}.json"
     deadline = time.monotonic() + 240
@@ -109,7 +101,7 @@ def test_killed_sweep_resumes(tmp_path):
     diag = out / "runs" / first / "diagnostics.csv"
     mtime = diag.stat().st_mtime_ns
 
-    res = subprocess.run([sys.executable, str(SWEEP), str(grid), "-o", str(out), "--workers", "1"], env=_env(),
+    res = subprocess.run([*SWEEP_CLI, str(grid), "-o", str(out), "--workers", "1"], env=_env(),
                          capture_output=True, text=True, timeout=300)
     assert res.returncode == 0, res.stdout + res.stderr
     assert "1 done before" in res.stdout and "1 to run" in res.stdout

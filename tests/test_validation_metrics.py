@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import json
 import math
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -15,10 +14,8 @@ import yaml
 from taichi_mps.analysis import (floating_figures, free_surface_level, hydrostatic_figures, is_still_water,
                                  load_run, settling_figures)
 from taichi_mps.io.output import VtuSeries, write_vtu
+from taichi_mps.studies import sweep
 from taichi_mps.validation import archimedes_draft
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tools"))
-import sweep  # noqa: E402
 
 RHO, G = 1000.0, 9.81
 L0, W, H = 0.005, 0.1, 0.1

@@ -1,9 +1,12 @@
 """Stability map: small scenes across the extremes, each judged by the invariants of
 taichi_mps/invariants.py, as a table (CSV + markdown) and a PNG map.
 
-    python tools/stability.py --quick                 # ~30 points, a few minutes -> out/stability_quick/
-    python tools/stability.py -o out/stability        # the full map (~140 points)
-    python tools/stability.py --only 'splash/courant'  # points whose label matches a regular expression
+    taichi-mps stability --quick                 # ~30 points, a few minutes -> out/stability_quick/
+    taichi-mps stability -o out/stability        # the full map (~140 points)
+    taichi-mps stability --only 'splash/courant'  # points whose label matches a regular expression
+
+(``python tools/stability.py ...`` is the same command; the default output folder is out/ of the current
+folder, and of the repository for tools/stability.py.)
 
 Each point runs in its own process (``--point JSON``, Taichi starts inside it), so a blow-up, a crash or
 a hang (``--timeout``) of one point is recorded and the map goes on. Scenes (``stability_case`` in
@@ -22,8 +25,10 @@ overlap_mixed) and scheme (cmps-hs, standard). Output in DIR: ``stability.csv`` 
 status stable | unstable | diverged | crashed | timeout, the failed invariants with their figures,
 the worst figure of each invariant, the divergence message), ``stability.md`` (one table per scene
 and axis: configurations as columns) and ``stability.png``. Exit code 0 (also when points fail: that
-is the map), 2 for bad arguments.
+is the map), 2 for bad arguments, 3 when the output folder cannot be written, 130 interrupted.
 """
+from __future__ import annotations
+
 import argparse
 import csv
 import json
@@ -33,7 +38,8 @@ import sys
 import time
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
+# the folder that holds the taichi_mps package: each point's process imports the same taichi_mps from it
+PKG_ROOT = Path(__file__).resolve().parents[2]
 MODELS = ("two_fluid", "overlap_single", "overlap_mixed")
 SCHEMES = ("cmps-hs", "standard")
 INVARIANTS = ("finite", "in_domain", "overlap", "compression", "energy")
@@ -95,11 +101,11 @@ def run_point_here(spec: dict, threads: int) -> dict:
 
 def run_point(spec: dict, threads: int, timeout: float) -> dict:
     env = dict(os.environ, TI_SKIP_VERSION_CHECK="ON")
-    env["PYTHONPATH"] = str(ROOT) + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
-    cmd = [sys.executable, str(Path(__file__).resolve()), "--point", json.dumps(spec), "--threads", str(threads)]
+    env["PYTHONPATH"] = str(PKG_ROOT) + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
+    cmd = [sys.executable, "-m", "taichi_mps.studies.stability", "--point", json.dumps(spec), "--threads", str(threads)]
     w0 = time.perf_counter()
     try:
-        proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, env=env, cwd=ROOT)
+        proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, env=env, cwd=PKG_ROOT)
     except subprocess.TimeoutExpired:
         return {"status": "timeout", "message": f"no result within {timeout:g} s (--timeout)",
                 "wall_s": time.perf_counter() - w0, "checks": {}}
@@ -249,8 +255,12 @@ def write_csv(rows, path: Path):
     os.replace(tmp, path)
 
 
-def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+class StabilityArgsError(Exception):
+    """Bad options of the stability map (exit code 2)."""
+
+
+def add_arguments(ap: argparse.ArgumentParser) -> None:
+    """The options of ``taichi-mps stability`` (and ``python tools/stability.py``)."""
     ap.add_argument("--quick", action="store_true", help="a small subset (a few minutes on 2 cores)")
     ap.add_argument("-o", "--out", help="output folder (default out/stability or out/stability_quick)")
     ap.add_argument("--threads", type=int, default=1, help="Taichi CPU threads per point (default 1)")
@@ -258,10 +268,43 @@ def main(argv=None) -> int:
     ap.add_argument("--timeout", type=float, default=600.0, help="per point [s] (default 600)")
     ap.add_argument("--only", default=None, help="run the points whose label (scene/axis=value/config) matches "
                     "this regular expression")
+    ap.add_argument("--list", action="store_true", help="list the points (label per line) and exit")
     ap.add_argument("--point", help=argparse.SUPPRESS)
-    a = ap.parse_args(argv)
+
+
+EPILOG = """examples:
+  taichi-mps stability --quick                      # ~30 points, a few minutes -> out/stability_quick/
+  taichi-mps stability -o out/stability --jobs 2    # the full map (~140 points)
+  taichi-mps stability --only 'splash/courant'      # points whose label matches a regular expression
+  taichi-mps stability --quick --list               # the points, without running them
+
+exit codes:
+  0    the map was written (also when points fail: that is the map)
+  2    bad options (--only matching no point, a value not positive)
+  3    the output folder cannot be written
+  130  interrupted
+"""
+
+
+def run(a, out_root: Path | None = None) -> int:
+    """``taichi-mps stability`` with the parsed options ``a``; the default output folder is under
+    ``out_root``/out (the current folder when None)."""
+    try:
+        return _run(a, out_root)
+    except StabilityArgsError as exc:
+        print(f"stability: {exc}", file=sys.stderr)
+        return 2
+    except OSError as exc:   # the output folder cannot be created or written
+        print(f"stability: cannot write the output: {exc}", file=sys.stderr)
+        return 3
+    except KeyboardInterrupt:
+        print("stability: interrupted", file=sys.stderr)
+        return 130
+
+
+def _run(a, out_root: Path | None) -> int:
     if a.threads < 1 or a.jobs < 1 or a.timeout <= 0:
-        ap.error("--threads, --jobs and --timeout must be positive")
+        raise StabilityArgsError("--threads, --jobs and --timeout must be positive")
     if a.point:
         rec = run_point_here(json.loads(a.point), a.threads)
         print("RESULT " + json.dumps(rec), flush=True)
@@ -270,11 +313,16 @@ def main(argv=None) -> int:
     try:
         only = re.compile(a.only) if a.only else None
     except re.error as exc:
-        ap.error(f"--only: {exc}")
+        raise StabilityArgsError(f"--only: {exc}") from None
     specs = [p for p in points(a.quick) if only is None or only.search(p["label"])]
     if not specs:
-        ap.error(f"no point matches --only {a.only!r}")
-    out = Path(a.out) if a.out else ROOT / "out" / ("stability_quick" if a.quick else "stability")
+        raise StabilityArgsError(f"no point matches --only {a.only!r}")
+    if a.list:
+        for s in specs:
+            print(s["label"])
+        return 0
+    root = Path(out_root) if out_root is not None else Path()
+    out = Path(a.out) if a.out else root / "out" / ("stability_quick" if a.quick else "stability")
     out.mkdir(parents=True, exist_ok=True)
     w0 = time.perf_counter()
     rows = [None] * len(specs)
@@ -298,6 +346,17 @@ def main(argv=None) -> int:
     print(md)
     print(f"wrote {out / 'stability.csv'}, {out / 'stability.md'}, {out / 'stability.png'} ({wall:.0f} s)")
     return 0
+
+
+def parser(prog: str = "stability") -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog=prog, description=__doc__.split("\n\n")[0], epilog=EPILOG,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_arguments(ap)
+    return ap
+
+
+def main(argv=None, out_root: Path | None = None) -> int:
+    return run(parser().parse_args(argv), out_root)
 
 
 if __name__ == "__main__":

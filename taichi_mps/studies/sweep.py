@@ -1,6 +1,10 @@
 """Parameter sweep: run a grid of cases, one process per case, on dask.distributed; resumable.
 
-    python tools/sweep.py GRID.yaml [--workers N] [--scheduler tcp://HOST:8786] [-o OUT] [--retry-failed]
+    taichi-mps sweep GRID.yaml [--workers N] [--scheduler tcp://HOST:8786] [-o OUT] [--retry-failed]
+    taichi-mps sweep --list                    # the grids shipped in tools/ (sweep_*.yaml)
+
+(``python tools/sweep.py ...`` is the same command.) It needs the optional extra ``sweep`` (dask[distributed]
+and pyarrow: ``pip install -e '.[sweep]'``); without it the command says so and exits with 2.
 
 GRID.yaml (paths relative to the grid file)::
 
@@ -29,8 +33,8 @@ record and runs again from the start (``--overwrite`` of its own folder: wall ti
 The grid file is read with the case files' strict loader (size, nesting and alias caps, duplicate keys
 refused); at most MAX_CASES cases, a timeout in (0, 30 days], times that are numbers.
 
-Exit codes: 0 every case done, 1 some case failed, 2 bad grid file or options, 3 the sweep folder cannot be
-written, 130 interrupted.
+Exit codes: 0 every case done, 1 some case failed, 2 bad grid file or options (or the extra ``sweep`` is not
+installed), 3 the sweep folder cannot be written, 130 interrupted.
 """
 from __future__ import annotations
 
@@ -47,9 +51,12 @@ import sys
 import time
 from pathlib import Path
 
-REPO = Path(__file__).resolve().parents[1]
-if str(REPO) not in sys.path:
-    sys.path.insert(0, str(REPO))
+# the folder that holds the taichi_mps package (the repository in a clone or an editable install): each case's
+# subprocess imports the same taichi_mps from it
+REPO = Path(__file__).resolve().parents[2]
+# the grids shipped with the repository (tools/sweep_*.yaml; their paths are relative to tools/)
+GRIDS_DIR = REPO / "tools"
+EXTRA_HINT = "install the optional extra sweep: pip install 'taichi-mps[sweep]' (in a clone: pip install -e '.[sweep]')"
 
 KNOWN_AXES = {"l0": "domain.particle_spacing", "scheme": "mps.scheme", "model": "coupling.model",
               "tolerance": "mps.pressure_solver.tolerance", "precision": "backend.precision",
@@ -72,6 +79,34 @@ COLUMNS = ["case", "status", "exit_code", "error", "run_id", "l0", "scheme", "mo
 
 class GridError(Exception):
     """Bad grid file or options: the message names the key."""
+
+
+def require_extra() -> None:
+    """dask.distributed and pyarrow (the extra ``sweep``) are importable, else GridError saying what to install."""
+    missing = []
+    for mod in ("dask.distributed", "pyarrow"):
+        try:
+            __import__(mod)
+        except ImportError:
+            missing.append(mod)
+    if missing:
+        raise GridError(f"{' and '.join(missing)} not installed (the sweep needs them): {EXTRA_HINT}")
+
+
+def shipped_grids() -> list[Path]:
+    """The grid files shipped in tools/ (empty when the package is installed without the repository)."""
+    return sorted(GRIDS_DIR.glob("sweep_*.yaml")) if GRIDS_DIR.is_dir() else []
+
+
+def grid_summary(path: Path) -> str:
+    """The first comment line of a grid file (what it sweeps)."""
+    try:
+        for line in path.read_text(encoding="utf-8").splitlines():
+            if line.startswith("#"):
+                return line.lstrip("# ").strip()
+    except (OSError, UnicodeDecodeError):
+        pass
+    return ""
 
 
 # ---------------------------------------------------------------------------------------------
@@ -517,6 +552,7 @@ def _terminate(signum, frame):
 
 def sweep(grid_path, out=None, workers: int = 2, scheduler=None, retry_failed: bool = False, log=print) -> int:
     grid = load_grid(grid_path)
+    require_extra()   # before any folder is made
     out = Path(out) if out else grid["out"]
     if out is None:
         raise GridError(f"{grid_path}: no out: in the grid file and no -o")
@@ -592,14 +628,52 @@ def _run_all(todo, specs, grid, out, workers, scheduler, log) -> int:
             cluster.close()
 
 
-def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description="run a grid of taichi-mps cases on dask.distributed (resumable)")
-    p.add_argument("grid", help="GRID.yaml")
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    """The options of ``taichi-mps sweep`` (and ``python tools/sweep.py``)."""
+    p.add_argument("grid", nargs="?", help="GRID.yaml (see --list for the shipped grids)")
     p.add_argument("-o", "--output", help="sweep folder (default: out: of the grid file)")
     p.add_argument("--workers", type=int, default=2, help="LocalCluster worker processes (default 2)")
     p.add_argument("--scheduler", help="address of a running dask scheduler, e.g. tcp://HOST:8786")
     p.add_argument("--retry-failed", action="store_true", help="run failed cases again")
-    args = p.parse_args(argv)
+    p.add_argument("--list", action="store_true", help="list the grids shipped in tools/ and exit")
+
+
+EPILOG = """examples:
+  taichi-mps sweep --list                                    # the shipped grids (tools/sweep_*.yaml)
+  taichi-mps sweep tools/sweep_tiny.yaml --workers 2         # 2 cases of 0.02 s -> out/sweep_tiny/
+  taichi-mps sweep tools/sweep_small.yaml -o out/my_sweep    # 18 cases; run it again to resume
+  taichi-mps sweep GRID.yaml --scheduler tcp://HOST:8786     # on a running dask scheduler
+
+needs the optional extra sweep (dask[distributed], pyarrow): pip install 'taichi-mps[sweep]'
+
+exit codes:
+  0    every case done
+  1    some case failed (its record keeps the exit code and the end of its stderr)
+  2    bad grid file or options, or the extra sweep is not installed
+  3    the sweep folder cannot be written
+  130  interrupted (run the same command again to resume)
+"""
+
+
+def list_grids(log=print) -> int:
+    grids = shipped_grids()
+    if not grids:
+        log(f"no shipped grids here ({GRIDS_DIR} does not exist: they come with the repository, tools/sweep_*.yaml)")
+        return 0
+    here = Path.cwd().resolve()
+    for g in grids:
+        shown = g.relative_to(here) if g.is_relative_to(here) else g
+        log(f"{shown}  {grid_summary(g)}")
+    return 0
+
+
+def run(args) -> int:
+    """``taichi-mps sweep`` with the parsed ``args``."""
+    if args.list:
+        return list_grids()
+    if not args.grid:
+        print("sweep: give a grid file (GRID.yaml; --list shows the shipped ones)", file=sys.stderr)
+        return 2
     try:
         return sweep(args.grid, args.output, args.workers, args.scheduler, args.retry_failed)
     except GridError as exc:
@@ -611,6 +685,13 @@ def main(argv=None) -> int:
     except KeyboardInterrupt:
         print("sweep: interrupted", file=sys.stderr)
         return 130
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="sweep", description="run a grid of taichi-mps cases on dask.distributed "
+                                "(resumable)", epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_arguments(p)
+    return run(p.parse_args(argv))
 
 
 if __name__ == "__main__":
