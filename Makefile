@@ -1,4 +1,6 @@
 # Set-up on a fresh Debian machine with Python 3.11: `make run` and `make test` create .venv on first use.
+# Any Python >= 3.10 works too: `make PY=python3.10 run`. `make run` needs only the base install (run + report);
+# the venv gets the test extra (with the sweep and amg extras) so that `make test` runs every test.
 PY ?= python3.11
 VENV := .venv
 BIN := $(VENV)/bin
