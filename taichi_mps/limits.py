@@ -81,13 +81,13 @@ def check_magnitudes(case, errors: list[str]) -> bool:
 
 
 def collision_time(k_n: float, m_eff: float, e: float) -> float:
-    """t_coll = pi / sqrt(k_n/m_eff - (eta_n/(2 m_eff))^2) of the linear spring-dashpot (physics.md section 5)."""
+    """t_coll = pi / sqrt(k_n/m_eff - (eta_n/(2 m_eff))^2) of the linear spring-dashpot (taichi_mps/solids/dem.py)."""
     z = damping_ratio(e)
     return math.pi / (math.sqrt(k_n / m_eff) * math.sqrt(1.0 - z * z))
 
 
 def damping_ratio(e: float) -> float:
-    """zeta = |ln e| / sqrt(pi^2 + ln^2 e), so that eta_n = 2 zeta sqrt(k_n m_eff) (physics.md section 5)."""
+    """zeta = |ln e| / sqrt(pi^2 + ln^2 e), so that eta_n = 2 zeta sqrt(k_n m_eff) (taichi_mps/solids/dem.py)."""
     le = abs(math.log(e))
     return le / math.sqrt(math.pi ** 2 + le ** 2)
 

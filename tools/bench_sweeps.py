@@ -16,7 +16,7 @@ forward, each row's sum over its ~14 entries on that side. Variants:
                  one: what the same loads cost without the recurrence.
 
 Prints ns per row and sweep and writes JSON (``--json``). The sweeps load a column index, a value and a vector
-entry per matrix entry; f32 halves the value's bytes but not the loads. Measured on the 2-vCPU EPYC VM (9k / 80k),
+entry per matrix entry; f32 halves the value's bytes but not the loads. Measured on a 2-core CPU machine (9k / 80k),
 with the rows row by row (before 2026-12-18's staggered order): f64 12.3 / 14.0, f32 values 12.3 / 13.0, all f32
 15.5 / 16.3, no recurrence 8.1 / 9.4 ns: the row-to-row recurrence added about half to what the loads cost alone.
 In the staggered order (``ParticleSystem.staggered_place``: no two consecutive rows couple), the same day: f64

@@ -39,11 +39,11 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tools"))
 from bench import fit_exponent, fluid_config, precision_config, run_config, write_json  # noqa: E402
 
-THROUGHPUT = {9000: 800e3, 20000: 700e3, 80000: 500e3}   # particle-steps/s the issue asks for, by target size
+THROUGHPUT = {9000: 800e3, 20000: 700e3, 80000: 500e3}   # particle-steps/s targets, by target size
 EXPONENT_SIZES = (5000, 9000, 20000, 80000, 300000)
 MAX_EXPONENT = 1.1
 MIN_F32_SPEEDUP = 1.5
-PRECISION_TOLERANCE = 1e-8   # the issue's PPE tolerance, at both precisions
+PRECISION_TOLERANCE = 1e-8   # the targets' PPE tolerance, at both precisions
 MAX_STARTUP_S = 5.0
 MAX_COUPLING_SHARE = 0.25
 MODELS = ("two_fluid", "overlap_single", "overlap_mixed")

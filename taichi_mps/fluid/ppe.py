@@ -724,7 +724,7 @@ DEFLATION_BLOCK = 6
 # / 6.6-10.3 (a wash: the two-worker solves vary 2x from run to run at this size), 9k 15.0-16.1 / 10.3-12.2 when on
 # two cores, 20k 36-44 / 26-34, 40k 76-89 / 55-68, 80k 164-176 / 127-132 (PPE iterations 28 / 33, 33 / 38, 41 / 49,
 # 29 / 35 and 29 / 36 deflated); at 1k-3k forced onto two cores 2.3 / 2.6-2.8, 4.2-4.6 / 3.5-3.8, 5.3-6.4 / 4.3-4.6.
-# Since the take-overs (two_domain.py) the two-worker solve no longer varies 2x at 5k. Re-measured on the AMD EPYC VM
+# Since the take-overs (two_domain.py) the two-worker solve no longer varies 2x at 5k. Re-measured on a later machine
 # (same command, workers 1 / 2 forced, 3 rounds alternating, 80 steps after 30; 60 after 30 at 5k): 1.5k 3.55-3.74
 # / 3.75-4.26 ms, 2.5k 4.88-6.49 / 4.07-6.39, 3.5k 7.10-8.05 / 5.84-6.08, 5k 10.7-11.3 / 6.3-7.7 (PPE iterations 22 /
 # 25, 25 / 29, 27 / 32, 29 / 34). The phases outside the solve run faster too (3.5k: neighbours 2.1-2.4 / 1.35-1.64

@@ -1,4 +1,4 @@
-"""DEM for rigid cylinders (2D disks per unit length): linear spring-dashpot contacts, physics.md section 5.
+"""DEM for rigid cylinders (2D disks per unit length): linear spring-dashpot contacts.
 
 Bodies are disks of radius r standing for cylinders of unit length: m = rho_s pi r^2, I = m r^2 / 2
 (per unit length, so forces are N/m, torques N m/m, energies J/m). Contacts, for a pair (a, b) with
@@ -241,7 +241,7 @@ class DEM:
                 self.cell_fill[c] += 1
 
     # ------------------------------------------------------------------------------------------
-    # Contact geometry and law (physics.md section 5)
+    # Contact geometry and law (the module docstring)
     # ------------------------------------------------------------------------------------------
     @ti.func
     def _pair_kinematics(self, a, b, h):
