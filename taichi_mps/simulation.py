@@ -469,6 +469,34 @@ class Simulation:
         if burst > max(LOST_BURST, LOST_BURST_SHARE * self.num_fluid):
             raise SimulationDiverged(f"diverged at t = {self.t:.6g} s: {burst} fluid particles left the domain in one "
                                      f"step (splashes leave one by one; a burst is a blow-up); {self.limit_hint(dt)}")
+        if burst > 0:
+            self._check_lost_exit(dt)
+
+    def _check_lost_exit(self, dt: float):
+        """Where the lost liquid left the grid box: over a side wall's top it may (a splash leaves the tank), but
+        through the floor, through a side wall more than its thickness below its top, or through the box's
+        ceiling (3 x the top: no flow driven by the tank's own weight throws liquid that high) it passed through
+        a wall or was shot out by the pressure: the step is too long for the scheme, and the run stops."""
+        from .geometry import GHOST
+        ghost = self.ps.type.to_numpy() == GHOST
+        if not ghost.any():
+            return
+        p = self.ps.pos.to_numpy()[ghost]
+        lo, hi = self.ps.box_lo, self.ps.box_hi
+        below_top = self.case.domain.tank.height + lo[1]   # lo[1] = -(wall and dummy layers + 1) l0
+        what = None
+        for x, y in p:
+            if y < lo[1]:
+                what = f"passed through the floor (it left the tank at x = {x:.4g} m, y = {y:.4g} m)"
+            elif y > hi[1]:
+                what = (f"was thrown above the domain's ceiling, y = {hi[1]:.3g} m (about 3 x the tank's top), at x = {x:.4g} m: "
+                        f"the pressure shot it out")
+            elif (x < lo[0] or x > hi[0]) and y < below_top:
+                side = "left" if x < lo[0] else "right"
+                what = (f"passed through the {side} wall (it left the tank at x = {x:.4g} m, y = {y:.4g} m, below the "
+                        f"wall's top)")
+            if what:
+                raise SimulationDiverged(f"diverged at t = {self.t:.6g} s: a fluid particle {what}; {self.limit_hint(dt)}")
 
     def _coupling_hook(self, hook, dt: float, t0: float) -> float:
         """Run one coupling hook, adding its wall time to coupling_wall (and to the 'coupling' phase)."""

@@ -6,8 +6,8 @@
     python tools/zhang_pile.py snapshots -0.01 0.01 0.03 --png docs/zhang_pile_pressure.png
 
 ``still``: the gate never opens; the pile's vertical fluid force against Archimedes (rho_l g V of the 33 disks),
-the floor and contact load against the submerged weight and the horizontal force against the weight, averaged
-over t in [0.2, 0.3] s (after the case's settling; ``--set time.start=0`` for none).
+with its step-to-step standard deviation, the floor and contact load against the submerged weight, the horizontal
+force against the weight and the largest disk speed, over t in [0.2, 0.3] s (after the case's settling; ``--set time.start=0`` for none).
 ``release``: at 0.01 and 0.03 s the mean and least pressure of the liquid within 0.6 D of a disk centre, with
 rho g (0.12 m - y) beside it; the groups (a surface gap wider than D starts one), the left / right wall counts
 and the mean centre x at 0.1, 0.3 and 0.5 s; the liquid lost; the fluid force on the pile averaged over
@@ -44,16 +44,20 @@ def still(overrides: list[str], T: float = 0.3) -> dict:
     V = sim.dem.n * math.pi * D * D / 4
     rho_l, rho_s, g = case.fluid.density, case.solids.density, 9.81
     t_end = T
-    F, C = [], []
+    F, C, speed = [], [], []
     while sim.t < t_end - 1e-12:
         sim.step(t_end)
         if sim.t > t_end - 0.1:
             F.append(sim.coupling.hydro_force.to_numpy().sum(axis=0))
             C.append(sim.dem.force.to_numpy().sum(axis=0))
-    F, C = np.mean(F, axis=0), np.mean(C, axis=0)
+            speed.append(float(np.hypot(*sim.dem.vel.to_numpy().T).max()))
+    Fs = np.array(F)
+    F, C = Fs.mean(axis=0), np.mean(C, axis=0)
     return {"overrides": overrides, "vertical_force_over_archimedes": F[1] / (rho_l * g * V),
+            "vertical_force_step_std_over_archimedes": float(Fs[:, 1].std()) / (rho_l * g * V),
             "contact_over_submerged_weight": C[1] / ((rho_s - rho_l) * g * V),
-            "horizontal_force_over_weight": F[0] / (rho_s * g * V)}
+            "horizontal_force_over_weight": F[0] / (rho_s * g * V),
+            "largest_disk_speed_mm_s": 1000.0 * float(np.max(speed))}
 
 
 def _pile_pressure(sim) -> tuple[float, float, float]:

@@ -1,0 +1,69 @@
+"""Where lost liquid left the tank decides whether the run goes on: a splash over a side wall's top may leave
+(the summary counts it), a particle through the floor, through a wall below its top or shot above the domain's
+ceiling (about 3 x the tank's top) means the step was too long for the scheme, and the run stops with a message
+that says where the particle went and which key to change."""
+import os
+
+import numpy as np
+import pytest
+
+os.environ.setdefault("TI_SKIP_VERSION_CHECK", "ON")
+
+from taichi_mps.config import case_from_dict  # noqa: E402
+from taichi_mps.geometry import FLUID, GHOST  # noqa: E402
+from taichi_mps.simulation import Simulation, SimulationDiverged  # noqa: E402
+
+L0 = 0.005
+CASE = {"backend": {"threads": 1},
+        "domain": {"tank": {"width": 0.1, "height": 0.06}, "particle_spacing": L0},
+        "fluid": {"blocks": [{"x": [0.0, 0.04], "y": [0.0, 0.04]}]},
+        "time": {"end": 0.1}}
+
+
+def _sim_with_one_particle_at(x, y):
+    """A still block with its top-right particle moved to (x, y), the liquid otherwise at rest."""
+    sim = Simulation(case_from_dict(CASE))
+    pos, typ = sim.ps.pos.to_numpy(), sim.ps.type.to_numpy()
+    i = int(np.flatnonzero(typ == FLUID)[np.argmax(pos[typ == FLUID].sum(axis=1))])
+    pos[i] = (x, y)
+    sim.ps.pos.from_numpy(pos)
+    return sim, i
+
+
+@pytest.mark.parametrize("where, words", [
+    ((0.05, -0.1), "passed through the floor"),
+    ((0.2, 0.01), "passed through the right wall"),
+    ((-0.1, 0.01), "passed through the left wall"),
+    ((0.05, 0.5), "thrown above the domain's ceiling")])
+def test_liquid_through_a_wall_or_above_the_ceiling_stops_the_run(where, words):
+    """The particle is outside the grid box after the first step (the box is the tank, its walls and one l0, up
+    to about 3 x the top): lost there, it stops the run with the place and the Courant hint."""
+    sim, _ = _sim_with_one_particle_at(*where)
+    with pytest.raises(SimulationDiverged) as err:
+        sim.step()
+    msg = str(err.value)
+    assert words in msg and "time.courant" in msg, msg
+
+
+def test_a_splash_over_a_side_wall_top_is_counted_not_stopped():
+    """A particle that leaves the box sideways above the wall's top (a splash over the wall) is lost, counted,
+    and the run goes on."""
+    sim, i = _sim_with_one_particle_at(0.2, 0.07)   # right of the box, above the 6 cm wall top
+    sim.step()
+    sim.step()
+    assert int(sim.ps.lost[None]) == 1 and sim.ps.type.to_numpy()[i] == GHOST
+
+
+@pytest.mark.slow
+def test_the_splash_past_its_stable_courant_number_stops():
+    """The stability map's splash (CMPS-HS dam break, 200 particles) at Courant 0.5, past its largest stable
+    value 0.2: one particle was shot above the ceiling at t = 0.22 s and the run used to go on with its in_domain
+    invariant failed; it now stops there with that message. At the default 0.2 every invariant holds and the run
+    ends. (At 0.3 the run ends too, with the liquid's mean n/n0 at 0.961: a volume error, which the map reports
+    and the run does not stop for.)"""
+    from taichi_mps.validation import run_stability_point, stability_case
+    r = run_stability_point(stability_case("splash", courant=0.5)[0])
+    assert r["status"] == "diverged" and "thrown above the domain's ceiling" in r["message"], r["message"]
+    assert 0.1 < r["t"] < 0.3, r["t"]
+    ok = run_stability_point(stability_case("splash", courant=0.2)[0])
+    assert ok["status"] == "stable", ok
