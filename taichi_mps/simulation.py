@@ -489,14 +489,15 @@ class Simulation:
             if y < lo[1]:
                 what = f"passed through the floor (it left the tank at x = {x:.4g} m, y = {y:.4g} m)"
             elif y > hi[1]:
-                what = (f"was thrown above the domain's ceiling, y = {hi[1]:.3g} m (about 3 x the tank's top), at x = {x:.4g} m: "
-                        f"the pressure shot it out")
+                what = (f"was thrown above the domain's ceiling, y = {hi[1]:.3g} m (about 3 x the tank's top), "
+                        f"at x = {x:.4g} m: the pressure shot it out")
             elif (x < lo[0] or x > hi[0]) and y < below_top:
                 side = "left" if x < lo[0] else "right"
                 what = (f"passed through the {side} wall (it left the tank at x = {x:.4g} m, y = {y:.4g} m, below the "
                         f"wall's top)")
             if what:
-                raise SimulationDiverged(f"diverged at t = {self.t:.6g} s: a fluid particle {what}; {self.limit_hint(dt)}")
+                raise SimulationDiverged(f"diverged at t = {self.t:.6g} s: a fluid particle {what}; "
+                                         f"{self.limit_hint(dt)}")
 
     def _coupling_hook(self, hook, dt: float, t0: float) -> float:
         """Run one coupling hook, adding its wall time to coupling_wall (and to the 'coupling' phase)."""

@@ -44,7 +44,7 @@ _DRAFT = "the draft misses Archimedes' by more than 5 % of R (the liquid's ~1 % 
 FLOAT_XFAIL = {
     "two_fluid": _DRAFT + "draft 0.856 R against 1.000 R, heave range 0.16 R over the first third, 0.034 R over the last",
     "overlap_single": _DRAFT + "draft 0.947 R against 1.000 R, heave 0.30 R, then 0.035 R",
-    "overlap_mixed": _DRAFT + "draft 1.074 R against 1.000 R, heave 0.38 R, then 0.075 R"}
+    "overlap_mixed": _DRAFT + "draft 0.896 R against 1.000 R, heave 0.22 R, then 0.089 R"}
 
 
 @pytest.mark.slow
@@ -78,7 +78,7 @@ _DRAG = ("the drag is not in the published band (0.9-1.6) at D/l0 = 4: the liqui
          "sweep (tools/sweep_settling.yaml, README); ")
 DRAG_XFAIL = {"two_fluid": _DRAG + "C_D = 2.54, U = 0.321 m/s",
               "overlap_single": _DRAG + "C_D = 2.00, U = 0.362 m/s",
-              "overlap_mixed": _DRAG + "C_D = 2.18, U = 0.346 m/s"}
+              "overlap_mixed": _DRAG + "C_D = 2.01, U = 0.361 m/s"}
 
 
 @pytest.mark.slow

@@ -5,7 +5,7 @@
     python tools/zhang_pile.py release [--set KEY=VALUE ...]      # groups, pile pressure and force after release
     python tools/zhang_pile.py snapshots -0.01 0.01 0.03 --png docs/zhang_pile_pressure.png
 
-``still``: the gate never opens; the pile's vertical fluid force against Archimedes (rho_l g V of the 33 disks),
+``still``: the gate never opens (``--frozen``: the disks held where they start); the pile's vertical fluid force against Archimedes (rho_l g V of the 33 disks),
 with its step-to-step standard deviation, the floor and contact load against the submerged weight, the horizontal
 force against the weight and the largest disk speed, over t in [0.2, 0.3] s (after the case's settling; ``--set time.start=0`` for none).
 ``release``: at 0.01 and 0.03 s the mean and least pressure of the liquid within 0.6 D of a disk centre, with
@@ -39,8 +39,10 @@ def _sim(overrides: list[str]):
     return case, Simulation(case)
 
 
-def still(overrides: list[str], T: float = 0.3) -> dict:
+def still(overrides: list[str], T: float = 0.3, frozen: bool = False) -> dict:
     case, sim = _sim(overrides + ["gates[0].open.start=100"])
+    if frozen:   # a diagnostic: the disks never move (the DEM is not advanced), the liquid around them does
+        sim.dem.advance = lambda t, dt: None
     V = sim.dem.n * math.pi * D * D / 4
     rho_l, rho_s, g = case.fluid.density, case.solids.density, 9.81
     t_end = T
@@ -117,12 +119,14 @@ def main(argv=None) -> int:
     ap.add_argument("times", nargs="*", type=float, help="snapshots: the times [s]")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="a case override")
     ap.add_argument("--png", type=Path, default=Path("zhang_pile_pressure.png"))
+    ap.add_argument("--frozen", action="store_true", help="still: hold every disk where it starts (no DEM)")
+    ap.add_argument("--T", type=float, default=0.3, help="still: end time [s]; the figures are over its last 0.1 s")
     a = ap.parse_args(argv)
     t0 = time.perf_counter()
     if a.mode == "snapshots":
         snapshots(a.set, a.times or [-0.01, 0.01, 0.03], a.png)
         return 0
-    r = still(a.set) if a.mode == "still" else release(a.set)
+    r = still(a.set, a.T, a.frozen) if a.mode == "still" else release(a.set)
     r["wall_s"] = round(time.perf_counter() - t0, 1)
     print(json.dumps(r))
     return 0

@@ -20,13 +20,14 @@ Force on a disk (one choice for both overlap models, see the docs/models.md). Wi
 f_i = rho_i (u_i^{n+1} - u_i^n - du_c,i) / dt the liquid's force density without the coupling term
 (du_c is the velocity the coupling imposed this step, eqs. 14 / 22), the hydrodynamic force and torque are
 
-    F_b = sum_i phi_ib V_i (f_i - rho_i g),   T_b = sum_i phi_ib V_i (r_i - c_b) x (f_i - rho_i g)
+    F_b = sum_i phi_ib V_i (f_i - rho_l g),   T_b = sum_i phi_ib V_i (r_i - c_b) x (f_i - rho_l g)
 
 i.e. the pressure, viscous and collision force on the overlapped liquid, the integral of eq. 12 (and 20)
-with the body's own exact weight rho_s g pi R^2 applied by the DEM. By eq. 11, rho Du/Dt - f_int - rho g is
--grad p + mu lap u, so in still water F_b is the buoyancy rho_l g V_submerged: a partly immersed disk
-gets exactly the physics.md section 4 form (the dry part carries its weight only), and a fully immersed one
-eq. 12. Each disk sums over the particles of the search-grid cells its bounding box touches, in cell and
+with the body's own exact weight rho_s g pi R^2 applied by the DEM (the mixed model gives its mixture the
+liquid's weight rho_l g, so rho_l g is what each covered cell's body force was). By eq. 11,
+rho Du/Dt - f_int - rho g is -grad p + mu lap u, so in still water F_b is the buoyancy rho_l g V_submerged: a
+partly immersed disk gets exactly rho_s g V - rho_l g V_sub (the dry part carries its weight only), and a fully
+immersed one eq. 12. Each disk sums over the particles of the search-grid cells its bounding box touches, in cell and
 index order: no float atomics, so the sum is the same at any thread count.
 """
 
@@ -191,7 +192,12 @@ class OverlapCoupling(CouplingModel):
                 self.fluid.vel_star[i] += dv
                 self.ps.pos[i] += dt * dv
                 if ti.static(self.mixed):
-                    self.fluid.density[i] = self.rho_l + (self.rho_s - self.rho_l) * tot   # eq. 16
+                    rho_bar = self.rho_l + (self.rho_s - self.rho_l) * tot   # eq. 16
+                    self.fluid.density[i] = rho_bar
+                    # the mixture's weight is the liquid's alone: the DEM carries the solid's (rho_s g pi R^2)
+                    dg = dt * (self.rho_l / rho_bar - 1.0) * self.fluid.gravity
+                    self.fluid.vel_star[i] += dg
+                    self.ps.pos[i] += dt * dg
             self.phi_count[i] = cnt
             self.phi_total[i] = tot
             self.vel_start[i] = u0
@@ -218,7 +224,8 @@ class OverlapCoupling(CouplingModel):
                         for s in range(self.phi_count[i]):
                             if self.phi_body[i, s] == b:
                                 rho = self.fluid.density_of(i)
-                                fd = rho * (self.ps.vel[i] - self.vel_start[i] - self.coupling_dv[i]) / dt - rho * g
+                                du = self.ps.vel[i] - self.vel_start[i] - self.coupling_dv[i]
+                                fd = rho * du / dt - self.rho_l * g
                                 w = self.phi[i, s] * self.cell_volume
                                 d = self.ps.pos[i] - c
                                 F += w * fd

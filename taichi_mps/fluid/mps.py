@@ -1,4 +1,4 @@
-"""MPS / CMPS-HS liquid (paper section 2-1, eqs. 1-3; physics.md sections 1-3).
+"""MPS / CMPS-HS liquid (paper section 2-1, eqs. 1-3; docs/methods.md).
 
 One semi-implicit step (``MPSFluid.step``):
   1. ``predict``: u* = u + dt (nu lap(u) + g), r* = r + dt u*, then the optional particle collision;
@@ -189,7 +189,7 @@ class MPSFluid:
             self.density.fill(self.rho)
 
     # ------------------------------------------------------------------------------------------
-    # Operators (eqs. 1-3, physics.md 1-3), each a sum over the neighbour list
+    # Operators (eqs. 1-3), each a sum over the neighbour list
     # ------------------------------------------------------------------------------------------
     @ti.func
     def in_pressure_field(self, j):
@@ -291,7 +291,7 @@ class MPSFluid:
 
     @ti.func
     def gradient_cmps(self, i, phi: ti.template(), phi_hat: ti.template()):
-        """Momentum-conserving gradient (Khayyer & Gotoh 2008, physics.md 3):
+        """Momentum-conserving gradient (Khayyer & Gotoh 2008):
         (d/n0) sum_j (phi_i + phi_j) r_ij w_ij / |r_ij|^2, phi clipped >= 0.
 
         Antisymmetric in (i, j), so pairwise forces cancel. The paper's form subtracts
