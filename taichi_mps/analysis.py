@@ -249,12 +249,18 @@ def figures(run: RunData, times: Sequence[float] = SNAPSHOT_TIMES) -> dict:
     return out
 
 
+def rms_rel(Z, Zref) -> float:
+    """Relative RMS difference of Z against the reference Zref: sqrt(mean(((Z - Zref) / Zref)^2))."""
+    Z, Zref = np.asarray(Z), np.asarray(Zref)
+    return float(np.sqrt(np.mean(((Z - Zref) / Zref) ** 2)))
+
+
 def front_against_martin_moyce(run: RunData, T_max: float = 3.5, delays=np.arange(0.0, 0.5, 0.01)) -> Optional[dict]:
     """For a dam break (one fluid block against the left wall, no solids): the front Z = (front_x + l0/2)/a
     against Martin & Moyce (1952) at T = t sqrt(2 g / a) <= T_max, a = the block's width. Returns
     {"rms_raw", "rms_delay", "delay_T"} (RMS of the relative error, raw and after the start delay dT in
     ``delays`` (T units) that minimises it, as in tests/test_mps.py), or None when not applicable."""
-    from .validation import read_martin_moyce, rms_rel
+    from .data import read_martin_moyce
 
     cfg = run.config
     fluid = cfg.get("fluid") or {}
@@ -315,7 +321,7 @@ def particle_snapshots(run: RunData, t_from: float = 0.0) -> list[tuple[float, d
 def free_surface_level(pos: np.ndarray, l0: float, exclude_x: Optional[tuple[float, float]] = None) -> float:
     """Mean free-surface height [m] of liquid particles ``pos`` on a lattice of spacing l0: the top particle
     of each lattice column plus l0/2 (the top of its cell), averaged over the columns outside ``exclude_x``
-    (``validation.water_level`` reads it from a Simulation)."""
+    (``water_level`` in tests/scenarios.py reads it from a Simulation)."""
     if exclude_x is not None:
         pos = pos[(pos[:, 0] < exclude_x[0]) | (pos[:, 0] > exclude_x[1])]
     if pos.size == 0:
@@ -378,14 +384,25 @@ def _single_body(run: RunData) -> Optional[dict]:
     return {"t": c["t"][order], "x": c["x"][order], "y": c["y"][order], "s": s}
 
 
+def archimedes_draft(s: float) -> float:
+    """Draft / R of a floating 2D disk of density ratio s: the submerged area fraction
+    (theta - sin theta) / (2 pi) = s solved for theta, draft = R (1 - cos(theta/2))."""
+    lo, hi = 0.0, 2.0 * math.pi
+    for _ in range(100):
+        mid = 0.5 * (lo + hi)
+        if (mid - math.sin(mid)) / (2.0 * math.pi) < s:
+            lo = mid
+        else:
+            hi = mid
+    return 1.0 - math.cos(0.5 * lo)
+
+
 def floating_figures(run: RunData, window: float = 0.2) -> Optional[dict]:
     """For one cylinder lighter than the liquid: its mean draft over the last ``window`` seconds, (H - (y - R))
     / R with H the free-surface level away from the disk (|x - x_c| > 3 R) in the last output, against the
-    Archimedes draft of its density ratio (``validation.archimedes_draft``). Returns {"draft_R",
+    Archimedes draft of its density ratio (:func:`archimedes_draft`). Returns {"draft_R",
     "draft_expected_R", "draft_error_R" (draft - expected, in R), "heave_R" (max - min of y over the window,
     in R)}; None when not applicable."""
-    from .validation import archimedes_draft
-
     b = _single_body(run)
     if b is None or b["s"] >= 1.0:
         return None
@@ -406,8 +423,8 @@ def floating_figures(run: RunData, window: float = 0.2) -> Optional[dict]:
 
 def settling_figures(run: RunData, nu: Optional[float] = None) -> Optional[dict]:
     """For one cylinder heavier than the liquid: the terminal speed U [m/s], the slope of a straight-line fit of
-    y(t) while its centre is between 5 D and 3 D above the floor (as ``validation.settling_cylinder``), the
-    drag coefficient C_D = 2 (s - 1) g (pi D / 4) / U^2 and Re = U D / nu. None when not applicable or when
+    y(t) while its centre is between 5 D and 3 D above the floor (as ``settling_cylinder`` in tests/scenarios.py),
+    the drag coefficient C_D = 2 (s - 1) g (pi D / 4) / U^2 and Re = U D / nu. None when not applicable or when
     fewer than three outputs fall in that window."""
     b = _single_body(run)
     if b is None or b["s"] <= 1.0:
@@ -425,5 +442,5 @@ def settling_figures(run: RunData, nu: Optional[float] = None) -> Optional[dict]
 
 
 __all__ = ["clusters", "wall_gaps", "wall_counts", "nearest_index", "read_csv_columns", "RunData", "RunDataError",
-           "load_run", "figures", "front_against_martin_moyce", "particle_snapshots", "free_surface_level",
-           "is_still_water", "hydrostatic_figures", "floating_figures", "settling_figures", "SNAPSHOT_TIMES", "LIQUID_LOSS_WARN", "RIGHT_WALL_D", "LEFT_WALL_D"]
+           "load_run", "figures", "rms_rel", "front_against_martin_moyce", "particle_snapshots", "free_surface_level",
+           "is_still_water", "hydrostatic_figures", "archimedes_draft", "floating_figures", "settling_figures", "SNAPSHOT_TIMES", "LIQUID_LOSS_WARN", "RIGHT_WALL_D", "LEFT_WALL_D"]

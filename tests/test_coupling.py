@@ -16,7 +16,7 @@ from taichi_mps.backend import init_taichi  # noqa: E402
 from taichi_mps.config import ConfigError, case_from_dict  # noqa: E402
 from taichi_mps.coupling import MIN_RESOLUTION, MODELS  # noqa: E402
 from taichi_mps.coupling.overlap import overlap_fraction_np  # noqa: E402
-from taichi_mps import validation as v  # noqa: E402
+import scenarios as v  # noqa: E402  (tests/scenarios.py)
 
 MODEL_PARAMS = [pytest.param(m, id=m) for m in MODELS]
 

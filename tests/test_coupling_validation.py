@@ -12,7 +12,7 @@ import pytest
 os.environ.setdefault("TI_SKIP_VERSION_CHECK", "ON")
 
 from taichi_mps.coupling import MODELS  # noqa: E402
-from taichi_mps import validation as v  # noqa: E402
+import scenarios as v  # noqa: E402  (tests/scenarios.py)
 
 MODEL_PARAMS = [pytest.param(m, id=m) for m in MODELS]
 

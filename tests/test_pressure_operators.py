@@ -1,13 +1,13 @@
-"""Pressure-operator causes and their cures (taichi_mps/operator_checks.py; docs/methods.md "Pressure operators").
+"""Pressure-operator causes and their cures (tests/operator_checks.py; docs/methods.md "Pressure operators").
 
 Each test states the measured figure, the reference value and why its tolerance is what it is.
 """
 import numpy as np
 import pytest
 
+from operator_checks import gradient_error, lattice_block, projection_residual, wall_slide_error
 from taichi_mps.backend import init_taichi
 from taichi_mps.fluid.mps import hs_lattice_factor
-from taichi_mps.operator_checks import gradient_error, lattice_block, projection_residual, wall_slide_error
 
 
 @pytest.fixture(autouse=True)

@@ -138,7 +138,7 @@ def test_probes_nothing_reaches_read_zero_and_the_floor():
 
 @pytest.fixture(scope="module")
 def still_column_probes():
-    from taichi_mps.validation import still_column_probes as run
+    from scenarios import still_column_probes as run
     return run({"scheme": "cmps-hs"}, T=2.0, t_settle=1.0)   # after the start-up transient, as the other still-column tests
 
 
@@ -160,7 +160,7 @@ def face_probes(still_column_probes):
     transient is chaotic and the face sensors sit where the wall-pressure bias lives, so one realization's
     reading moves with round-off: over these 3 widths x (floor, left and right wall) single realizations read
     0.977-1.032 rho g (H - y), with MIC(0) at tau = 0.97 and 0.995 alike."""
-    from taichi_mps.validation import still_column_probes as run
+    from scenarios import still_column_probes as run
     runs = [still_column_probes] + [run({"scheme": "cmps-hs"}, T=2.0, t_settle=1.0, width=w) for w in (0.09, 0.11)]
     return {"floor": [r["floor"] for r in runs], "wall": [r[k] for r in runs for k in ("wall", "wall_right")]}
 
@@ -306,7 +306,8 @@ def test_impact_case_ships_sensor_p1():
 def test_impact_comparison_of_the_experiment_with_itself():
     """compare_impact of Buchner's record against itself: zero errors, the experiment's arrival T = 2.48; the
     moving average of a constant is that constant."""
-    from taichi_mps.validation import compare_impact, read_buchner_p1
+    from taichi_mps.data import read_buchner_p1
+    from taichi_mps.validation import compare_impact
     T, P = read_buchner_p1()
     c = compare_impact(np.concatenate([[0.0, T[0] - 1e-6], T]), np.concatenate([[0.0, 0.0], P]))
     assert c["arrival_error"] == 0.0 and c["average_max_error"] < 1e-12 and c["peak_ratio"] == 1.0

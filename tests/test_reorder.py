@@ -125,11 +125,11 @@ def test_coupled_overlap_mixed_with_reorder():
     never: the bodies move the same (positions within 1e-12 m: round-off, as the dam break above), the mixture
     density by id the same (1e-9 kg/m^3), and each liquid particle's rho is eq. 16 of its own phi,
     rho_l + (rho_s - rho_l) phi (1e-9 kg/m^3), with phi > 0 somewhere."""
-    from taichi_mps import validation as v
     from taichi_mps.simulation import Simulation
+    from taichi_mps.validation import coupled_case
     runs = []
     for k in (0, 4):
-        case = v.coupled_case("overlap_mixed", width=0.08, height=0.08, water=0.05, l0=0.0025,
+        case = coupled_case("overlap_mixed", width=0.08, height=0.08, water=0.05, l0=0.0025,
                               cylinders=[(0.02, 0.03, 0.01), (0.055, 0.045, 0.01)], density=2700.0, t_end=1.0,
                               threads=1, mps={"reorder_every": k})
         sim = Simulation(case)

@@ -226,7 +226,7 @@ def test_front_against_martin_moyce_finds_a_start_delay():
     import math
 
     from taichi_mps.analysis import RunData, front_against_martin_moyce
-    from taichi_mps.validation import read_martin_moyce
+    from taichi_mps.data import read_martin_moyce
 
     a, l0, g = 0.05715, 0.005715, 9.81
     T, Z = read_martin_moyce()

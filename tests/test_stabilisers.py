@@ -6,9 +6,9 @@ Each test states the measured figure and why its bound is what it is.
 import numpy as np
 import pytest
 
+from operator_checks import lattice_block
 from taichi_mps.backend import init_taichi
 from taichi_mps.config import StabilizationConfig
-from taichi_mps.operator_checks import lattice_block
 
 
 @pytest.fixture(autouse=True)

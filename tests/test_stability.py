@@ -14,7 +14,7 @@ import pytest
 from helpers import cli
 from taichi_mps import invariants as inv
 from taichi_mps.geometry import FLUID
-from taichi_mps.validation import run_stability_point, stability_case
+from taichi_mps.studies.stability import run_stability_point, stability_case
 
 # --------------------------------------------------------------------------------------------------
 # each invariant on constructed states

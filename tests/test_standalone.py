@@ -75,11 +75,11 @@ def test_fresh_clone_loads_the_martin_moyce_data(tmp_path):
                          text=True, timeout=120)
     assert res.returncode == 0, res.stderr
     assert not (clone.parent / _SH).exists()
-    code = ("import taichi_mps.validation as v\n"
-            "T, Z = v.read_martin_moyce()\n"
-            "T2, P = v.read_buchner_p1()\n"
-            "print(v.__file__)\n"
-            "print(v.data_path(v.MARTIN_MOYCE))\n"
+    code = ("import taichi_mps.data as d\n"
+            "T, Z = d.read_martin_moyce()\n"
+            "T2, P = d.read_buchner_p1()\n"
+            "print(d.__file__)\n"
+            "print(d.data_path(d.MARTIN_MOYCE))\n"
             "print(len(T), T[0], Z[0], len(T2))\n")
     env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
     env.update(PYTHONPATH=str(clone), TI_SKIP_VERSION_CHECK="ON")

@@ -11,11 +11,10 @@ import numpy as np
 import pytest
 import yaml
 
-from taichi_mps.analysis import (floating_figures, free_surface_level, hydrostatic_figures, is_still_water,
-                                 load_run, settling_figures)
+from taichi_mps.analysis import (archimedes_draft, floating_figures, free_surface_level, hydrostatic_figures,
+                                 is_still_water, load_run, settling_figures)
 from taichi_mps.io.output import VtuSeries, write_vtu
 from taichi_mps.studies import sweep
-from taichi_mps.validation import archimedes_draft
 
 RHO, G = 1000.0, 9.81
 L0, W, H = 0.005, 0.1, 0.1

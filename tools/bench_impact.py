@@ -36,10 +36,11 @@ def main(argv=None):
     import matplotlib.pyplot as plt
 
     from taichi_mps import validation as v
+    from taichi_mps.data import read_buchner_p1
 
     out = Path(args.replot or args.out)
     out.mkdir(parents=True, exist_ok=True)
-    T_ref, P_ref = v.read_buchner_p1()
+    T_ref, P_ref = read_buchner_p1()
     figures = ("arrival", "arrival_ref", "arrival_error", "average_max_error", "average_max_error_at",
                "average_rms_error", "peak", "peak_ref", "peak_ratio")
     runs = []

@@ -23,6 +23,7 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "tests"))   # operator_checks.py: the measurements the tests make
 os.environ.setdefault("TI_SKIP_VERSION_CHECK", "ON")
 
 OLD = {"surface_detection": "density"}   # the free-surface test before the pressure-operator cures (n* alone)
@@ -99,8 +100,11 @@ def main():
 
 def dam_break(args):
     from taichi_mps.backend import init_taichi
-    from taichi_mps.operator_checks import dam_break_misflags
-    from taichi_mps.validation import read_martin_moyce, rms_rel, surge_front
+    from operator_checks import dam_break_misflags
+
+    from taichi_mps.analysis import rms_rel
+    from taichi_mps.data import read_martin_moyce
+    from taichi_mps.validation import surge_front
 
     init_taichi("cpu", "f64", args.threads)
     rows = []

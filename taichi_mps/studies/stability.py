@@ -9,8 +9,8 @@ taichi_mps/invariants.py, as a table (CSV + markdown) and a PNG map.
 folder, and of the repository for tools/stability.py.)
 
 Each point runs in its own process (``--point JSON``, Taichi starts inside it), so a blow-up, a crash or
-a hang (``--timeout``) of one point is recorded and the map goes on. Scenes (``stability_case`` in
-taichi_mps/validation.py; D = 1 cm, ``time.dt_max`` = 1 s so that ``time.courant`` alone sets the step):
+a hang (``--timeout``) of one point is recorded and the map goes on. Scenes (:func:`stability_case` below;
+D = 1 cm, ``time.dt_max`` = 1 s so that ``time.courant`` alone sets the step):
 
     splash  fluid only: dam break, column 4 x 8 cm, l0 = 4 mm, tank 12 x 16 cm, 0.3 s (fragmenting splash)
     pile    solids only: 9 disks touching each other, the floor and both walls at start, 0.2 s
@@ -32,6 +32,7 @@ from __future__ import annotations
 import argparse
 import csv
 import json
+import math
 import os
 import subprocess
 import sys
@@ -91,10 +92,128 @@ def points(quick: bool) -> list[dict]:
 
 
 # ---------------------------------------------------------------------------------------------------
+# The scenes (tests/test_stability.py builds and runs them too)
+STABILITY_D = 0.01   # cylinder diameter of every stability scene [m]
+
+
+def stability_case(scene: str, *, scheme: str = "cmps-hs", model: str = "overlap_mixed", courant: float = 0.2,
+                   D_over_l0: float = 6.0, density_ratio: float = 2.7, normal_stiffness: float | None = None,
+                   restitution: float = 0.5, speed: float = 1.0, substeps="auto", t_end: float | None = None,
+                   threads: int = 1):
+    """A small scene at one point of the stability map, and the initial body velocities to set
+    (``(case, velocities)``, velocities an (n, 2) array or None). ``time.dt_max`` is 1 s, so the step is
+    set by ``time.courant`` alone (and, without liquid, by the DEM). D = 1 cm, aluminium unless said.
+
+    - ``splash``: fluid only. Dam break of a column a x 2a (a = 4 cm, l0 = a/10, 200 particles) in a tank
+      3a x 4a: the surge hits the right wall at ~0.11 s, runs up and falls back in fragments by 0.3 s.
+    - ``pile``: solids only. Five disks on the floor touching each other and both walls (tank 5 D), four
+      more resting in their grooves (touching at start), under gravity; k_n default 1e6 N/m.
+    - ``impact``: solids only. One disk 2 D above the floor, 4.5 D from the right wall of a 10 D tank,
+      thrown at it at ``speed``; k_n default 1e7 N/m.
+    - ``sink``: coupled. A disk of ``density_ratio`` at mid-depth of still water 3 D deep (tank 4 D), at
+      ``D_over_l0``; it sinks (or rises) and meets the floor (or the surface); k_n default 1e6 N/m.
+    - ``dam``: coupled. A water column 4 D x 4 D against the left wall of a 10 D x 6 D tank, with three
+      disks on the floor touching each other and the left wall at start: the surge carries them, hits
+      the right wall and splashes; D/l0 = ``D_over_l0`` (default 4 here: 256 particles).
+    """
+    import numpy as np
+
+    from ..config import case_from_dict
+    from ..validation import coupled_case
+
+    D, R = STABILITY_D, 0.5 * STABILITY_D
+    e = float(restitution)
+    contact = {"restitution": e, "wall_restitution": e}
+    tm = {"courant": courant, "dt_max": 1.0}
+    if scene == "splash":
+        a = 0.04
+        end = t_end or 0.3
+        case = case_from_dict({"backend": {"threads": threads},
+                               "domain": {"tank": {"width": 3 * a, "height": 4 * a}, "particle_spacing": a / 10},
+                               "fluid": {"blocks": [{"x": [0.0, a], "y": [0.0, 2 * a]}]}, "mps": {"scheme": scheme},
+                               "time": dict(tm, end=end)})
+        return case, None
+    if scene in ("pile", "impact"):
+        if scene == "pile":
+            W, H = 5 * D, 4 * D
+            cyl = [[(2 * k + 1) * R, R] for k in range(5)]
+            cyl += [[(2 * k + 2) * R, R + math.sqrt(3.0) * R] for k in range(4)]
+            k_n, end, vel = normal_stiffness or 1.0e6, t_end or 0.2, None
+        else:
+            W, H = 10 * D, 5 * D
+            cyl = [[W - 5 * D, 2 * D]]
+            k_n, end, vel = normal_stiffness or 1.0e7, t_end or 4.5 * D / max(speed, 1e-9) + 0.05, \
+                np.array([[speed, 0.0]])
+        contact["normal_stiffness"] = k_n
+        case = case_from_dict({"backend": {"threads": threads},
+                               "domain": {"tank": {"width": W, "height": H}, "particle_spacing": D / 4},
+                               "solids": {"density": 2700.0, "cylinders": [{"center": c, "diameter": D} for c in cyl],
+                                          "contact": contact, "substeps": substeps},
+                               "time": dict(tm, end=end)})
+        return case, vel
+    contact["normal_stiffness"] = normal_stiffness or 1.0e6
+    solids = {"contact": contact, "substeps": substeps}
+    if scene == "sink":
+        W, Hw = 4 * D, 3 * D
+        case = coupled_case(model, width=W, height=Hw + 1.5 * D, water=Hw, l0=D / D_over_l0,
+                            cylinders=[(0.5 * W, 0.5 * Hw, D)], density=1000.0 * density_ratio, t_end=t_end or 0.15,
+                            threads=threads, solids=solids, mps={"scheme": scheme})
+    elif scene == "dam":
+        case = coupled_case(model, width=10 * D, height=6 * D, water=None, l0=D / D_over_l0,
+                            cylinders=[((2 * k + 1) * R, R, D) for k in range(3)], density=1000.0 * density_ratio,
+                            t_end=t_end or 0.25, threads=threads, solids=solids,
+                            fluid_blocks=[{"x": [0.0, 4 * D], "y": [0.0, 4 * D]}], mps={"scheme": scheme})
+    else:
+        raise ValueError(f"unknown stability scene {scene!r} (splash, pile, impact, sink, dam)")
+    d = case.to_dict()
+    d["time"].update(tm)
+    return case_from_dict(d), None
+
+
+def run_stability_point(case, velocities=None, sample_every: int = 5, keep_sim: bool = False) -> dict:
+    """Run ``case`` to time.end, sampling the invariants (:mod:`taichi_mps.invariants`) every ``sample_every``
+    steps and at the end. A run that diverges (SimulationDiverged, NeighbourOverflow) is recorded, not
+    raised. Returns status ('stable', 'unstable' or 'diverged'), the message of a divergence, the worst
+    figure of each invariant and when each first failed, t reached, steps, wall time (and with ``keep_sim``
+    the Simulation, under "sim")."""
+    import time as _time
+
+    import numpy as np
+
+    from ..fluid.particles import NeighbourOverflow
+    from ..invariants import Monitor
+    from ..simulation import Simulation, SimulationDiverged
+
+    w0 = _time.perf_counter()
+    sim = Simulation(case)
+    if velocities is not None:
+        sim.dem.vel.from_numpy(np.asarray(velocities, float))
+        if sim.coupling_model == "two_fluid":
+            sim.coupling.after_dem(0.0)
+    mon = Monitor(sim)
+    T = case.time.end
+    message = ""
+    try:
+        while sim.t < T - 1e-12:
+            sim.step(T)
+            if sim.steps % sample_every == 0:
+                mon.sample()
+        mon.sample()
+    except (SimulationDiverged, NeighbourOverflow) as exc:
+        message = str(exc) if isinstance(exc, SimulationDiverged) else \
+            f"diverged at t = {sim.t:.6g} s: {exc}; {sim.limit_hint()}"
+        mon.sample()
+    status = "diverged" if message else ("stable" if mon.ok else "unstable")
+    extra = {"sim": sim} if keep_sim else {}
+    return {**extra, "status": status, "message": message, "t": sim.t, "steps": sim.steps,
+            "wall_s": _time.perf_counter() - w0,
+            "checks": {k: {"ok": c.ok, "value": c.value, "limit": c.limit, "detail": c.detail,
+                           "first_failure_t": mon.first_failure.get(k)} for k, c in mon.worst.items()}}
+
+
+# ---------------------------------------------------------------------------------------------------
 def run_point_here(spec: dict, threads: int) -> dict:
     """The child process: build the scene, run it with the invariant monitor, return the record."""
-    from taichi_mps.validation import run_stability_point, stability_case
-
     case, vel = stability_case(spec["scene"], threads=threads, **spec["params"])
     return run_stability_point(case, vel)
 

@@ -8,15 +8,15 @@
 * ``surface_misflags``: free-surface particles (p = 0) of a running simulation whose neighbourhood is full
   and symmetric.
 
-The wall-row bias against hydrostatic is measured by ``validation.still_column`` (``row_bias``).
-Used by ``tests/test_pressure_operators.py`` and the README table (``tools/bench_pressure.py``).
+The wall-row bias against hydrostatic is measured by ``taichi_mps.validation.still_column`` (``row_bias``).
+Used by tests/test_pressure_operators.py and tests/test_stabilisers.py (``lattice_block``), and by
+tools/bench_pressure.py (``dam_break_misflags``).
 """
-import math
 
 import numpy as np
 import taichi as ti
 
-from .geometry import FLUID, GHOST
+from taichi_mps.geometry import FLUID, GHOST
 
 RHO, G = 1000.0, 9.81
 
@@ -26,8 +26,8 @@ def lattice_block(nx: int, ny: int, l0: float = 0.01, jitter: float = 0.0, seed:
     """A free nx x ny lattice block of fluid particles (no walls), its MPSFluid and neighbour list.
     ``jitter``: uniform positional noise in [-jitter, jitter] l0 on each coordinate; ``stretch``: lattice
     pitch in units of l0. ``mps``: MPSFluid options."""
-    from .fluid.mps import MPSFluid
-    from .fluid.particles import ParticleSystem
+    from taichi_mps.fluid.mps import MPSFluid
+    from taichi_mps.fluid.particles import ParticleSystem
 
     ii, jj = np.meshgrid(np.arange(nx), np.arange(ny), indexing="ij")
     pos = np.stack([(ii.ravel() + 0.5) * l0, (jj.ravel() + 0.5) * l0], 1) * stretch
@@ -47,7 +47,7 @@ def projection_residual(mps: dict | None = None, n: int = 24, modes=("compressio
     Dn/Dt of the projected velocity over the particles within n/4 l0 of the centre, divided by that of u*,
     for each mode: 'compression' u* = -eps (x - xc) (div = -2 eps), 'wave' u* = -eps (L/pi) sin(pi (x - xc)/L)
     per component (div = -eps sum cos(pi (x - xc)/L), largest at the centre)."""
-    from .fluid.ppe import DirectSolver
+    from taichi_mps.fluid.ppe import DirectSolver
 
     l0 = 0.01
     ps, fluid, pos = lattice_block(n, n, l0, mps=mps)
@@ -102,7 +102,7 @@ def gradient_error(jitter: float, mps: dict | None = None, nx: int = 20, ny: int
 def neighbourhood(pos: np.ndarray, types: np.ndarray, l0: float, radius: float = 3.1):
     """Per particle: the neighbour count within radius l0 (non-ghost particles) and the asymmetry
     |sum_j (r_ij/r) w_ij| / n0 at that radius (w = re/r - 1), by brute force (small sets)."""
-    from .geometry import lattice_offsets
+    from taichi_mps.geometry import lattice_offsets
 
     _, r0 = lattice_offsets(radius, 2)
     n0 = np.sum(radius / r0 - 1.0)
@@ -124,7 +124,7 @@ def neighbourhood(pos: np.ndarray, types: np.ndarray, l0: float, radius: float =
 def surface_misflags(sim) -> dict:
     """Fluid particles the step set to p = 0 (``is_surface``) whose neighbourhood within 3.1 l0 is full and
     symmetric: at least as many neighbours as the lattice (28) and asymmetry below 0.1 of a flat surface's."""
-    from .fluid.mps import flat_surface_asymmetry, lattice_count
+    from taichi_mps.fluid.mps import flat_surface_asymmetry, lattice_count
 
     st = sim.ps.state_numpy()
     types = st["type"]
@@ -137,8 +137,8 @@ def surface_misflags(sim) -> dict:
 def dam_break_misflags(n: int = 20, times=(0.05, 0.1, 0.15, 0.2, 0.25), mps: dict | None = None, a: float = 0.05,
                        threads: int = 1) -> list[dict]:
     """``surface_misflags`` at the given times [s] of the Martin & Moyce dam break (column a x 2a, l0 = a/n)."""
-    from .config import case_from_dict
-    from .simulation import Simulation
+    from taichi_mps.config import case_from_dict
+    from taichi_mps.simulation import Simulation
 
     l0 = a / n
     sim = Simulation(case_from_dict({"backend": {"threads": threads},
@@ -162,9 +162,9 @@ def wall_slide_error(mps: dict | None = None, shifts=(0.0, 0.25, 0.5), depths=(2
     from the block's ends. On the lattice (s = 0) every gradient is exact; sliding by a fraction of l0 breaks the
     symmetry of the fluid-wall neighbourhoods, and the CMPS pair sum then carries 2 p_i sum r w / r^2 with
     p_i ~ rho g D l0. One MPSFluid for all (s, D): one compile."""
-    from .fluid.mps import MPSFluid
-    from .fluid.particles import ParticleSystem
-    from .geometry import DUMMY, WALL
+    from taichi_mps.fluid.mps import MPSFluid
+    from taichi_mps.fluid.particles import ParticleSystem
+    from taichi_mps.geometry import DUMMY, WALL
 
     ii, jj = np.meshgrid(np.arange(nx), np.arange(ny), indexing="ij")
     wx, wy = np.meshgrid(np.arange(-4, nx + 4), np.arange(1, 5), indexing="ij")
