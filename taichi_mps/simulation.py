@@ -165,7 +165,7 @@ class Simulation:
     def _build_fluid(self):
         from .fluid.mps import MPSFluid
         from .fluid.particles import ParticleSystem
-        from .fluid.ppe import make_pressure_solver
+        from .pressure import make_pressure_solver
 
         case = self.case
         d = case.domain

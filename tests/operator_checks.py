@@ -47,7 +47,7 @@ def projection_residual(mps: dict | None = None, n: int = 24, modes=("compressio
     Dn/Dt of the projected velocity over the particles within n/4 l0 of the centre, divided by that of u*,
     for each mode: 'compression' u* = -eps (x - xc) (div = -2 eps), 'wave' u* = -eps (L/pi) sin(pi (x - xc)/L)
     per component (div = -eps sum cos(pi (x - xc)/L), largest at the centre)."""
-    from taichi_mps.fluid.ppe import DirectSolver
+    from taichi_mps.pressure.direct import DirectSolver
 
     l0 = 0.01
     ps, fluid, pos = lattice_block(n, n, l0, mps=mps)

@@ -45,6 +45,7 @@ def test_parallel_sort_gives_the_serial_cell_and_neighbour_lists():
     the grid box (they must turn GHOST on both paths): cell_start, cell_particles, the neighbour lists and
     the elimination order of the parallel sort equal the serial sort's exactly."""
     from taichi_mps.fluid.particles import ParticleSystem
+    from taichi_mps.pressure.ordering import EliminationOrder
     from taichi_mps.simulation import Simulation
 
     sim = Simulation(dam_case())
@@ -60,13 +61,14 @@ def test_parallel_sort_gives_the_serial_cell_and_neighbour_lists():
         q = ParticleSystem(pos, types, ps.box_lo, ps.box_hi, ps.search_radius, ps.l0, parallel_sort=parallel)
         assert q.parallel_sort == parallel
         q.build_neighbour_list()
-        q.build_elimination_order()
+        o = EliminationOrder(q)
+        o.build()
         cnt = q.neighbour_count.to_numpy()
         nb = np.where(np.arange(q.max_neighbours)[None, :] < cnt[:, None], q.neighbours.to_numpy(), -1)
         out[parallel] = {"cell_start": q.cell_start.to_numpy(), "cell_particles": q.cell_particles.to_numpy(),
                          "neighbour_count": cnt, "neighbours": nb, "type": q.type.to_numpy(),
-                         "lost": q.lost[None], "order": q.order.to_numpy()[:q.num_ordered[None]],
-                         "order_rank": q.order_rank.to_numpy(), "order_start": q.order_start.to_numpy()}
+                         "lost": q.lost[None], "order": o.order.to_numpy()[:o.num_ordered[None]],
+                         "order_rank": o.order_rank.to_numpy(), "order_start": o.order_start.to_numpy()}
     a, b = out[False], out[True]
     assert a["lost"] == 2 and np.diff(a["cell_start"]).max() > 5   # the state tests what it should
     for k in a:
@@ -109,7 +111,7 @@ def test_parallel_pcg_matches_direct_solver(pc):
     max |p - p_direct| < 1e-7 max |p_direct|. 'mic' on the parallel path is multicolour SSOR: it must need
     clearly fewer iterations than Jacobi (measured at step 2: SSOR 31, Jacobi 49; serial MIC(0) 22), so its
     bound, 40, is below Jacobi's count; Jacobi's bound is 60."""
-    from taichi_mps.fluid.ppe import DirectSolver
+    from taichi_mps.pressure.direct import DirectSolver
     from taichi_mps.simulation import Simulation
 
     data = {"domain": {"tank": {"width": 0.1, "height": 0.12}, "particle_spacing": 0.005},

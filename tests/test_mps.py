@@ -151,13 +151,14 @@ def test_pcg_matches_direct_solver():
 def test_parallel_jacobi_pcg_path_matches_serial_mic():
     """The GPU code path (Jacobi-PCG with parallel kernels, forced here on the CPU) and the CPU path
     (serial MIC(0)-PCG) solve the same PPE: pressures agree to 1e-7 relative at tolerance 1e-10."""
-    from taichi_mps.fluid.ppe import PCGSolver
+    from taichi_mps.pressure.pcg_parallel import ParallelPCG
+    from taichi_mps.pressure.pcg_serial import SerialPCG
     from taichi_mps.simulation import Simulation
 
     p = []
     for serial, pc in ((True, "mic"), (False, "jacobi")):
         sim = Simulation(case_from_dict(small_case()))
-        sim.solver = PCGSolver(sim.fluid, 1e-10, 5000, warm_start=True, serial=serial, preconditioner=pc)
+        sim.solver = (SerialPCG if serial else ParallelPCG)(sim.fluid, 1e-10, 5000, warm_start=True, preconditioner=pc)
         sim.step()
         p.append(sim.ps.pressure.to_numpy())
         assert sim.last_ppe[1] < 1e-9

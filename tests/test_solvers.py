@@ -25,7 +25,7 @@ def test_amg_pcg_matches_direct_solver():
     hierarchy, step 2 with the hierarchy of step 1 reused (amg_rebuild_every: 2). After each step the
     direct solver solves the system the step assembled; max |p - p_direct| < 1e-7 max |p_direct|."""
     pytest.importorskip("pyamg")
-    from taichi_mps.fluid.ppe import DirectSolver
+    from taichi_mps.pressure.direct import DirectSolver
     from taichi_mps.simulation import Simulation
 
     init_taichi("cpu", "f64", 2)
@@ -48,7 +48,7 @@ def test_amg_pcg_matches_direct_solver():
 def test_auto_picks_pcg():
     """method: auto is MIC(0)-PCG at any size and arch (deflated from 30k particles on the CPU, where it beat
     AMG-PCG up to 300k particles): the resolution depends on nothing else."""
-    from taichi_mps.fluid.ppe import resolve_method
+    from taichi_mps.pressure import resolve_method
     case = case_from_dict(small_case(pressure_solver={"method": "auto"}))
     assert resolve_method(case.mps.pressure_solver) == "pcg"
 
@@ -77,7 +77,8 @@ def test_eisenstat_form_gives_the_textbook_mic_pcg():
     runs only when the split residual says the tolerance is reached) and give the sparse Cholesky pressure
     to 1e-7 relative. With max_iterations = 5 the solve stops short, and the residual it reports is the true
     |b - A p| / |b| (checked against the row products), not the split residual."""
-    from taichi_mps.fluid.ppe import DirectSolver, PCGSolver
+    from taichi_mps.pressure.direct import DirectSolver
+    from taichi_mps.pressure.pcg_serial import SerialPCG
     from taichi_mps.simulation import Simulation
 
     init_taichi("cpu", "f64", 2)
@@ -85,8 +86,8 @@ def test_eisenstat_form_gives_the_textbook_mic_pcg():
     assert sim.solver.eisenstat
     sim.step()
     p0 = sim.ps.pressure.to_numpy()
-    textbook = PCGSolver(sim.fluid, 1e-10, 2000, warm_start=False, eisenstat=False)
-    eisenstat = PCGSolver(sim.fluid, 1e-10, 2000, warm_start=False, eisenstat=True)
+    textbook = SerialPCG(sim.fluid, 1e-10, 2000, warm_start=False, eisenstat=False)
+    eisenstat = SerialPCG(sim.fluid, 1e-10, 2000, warm_start=False, eisenstat=True)
     it_t, res_t = textbook.solve()
     p_t = sim.ps.pressure.to_numpy()
     it_e, res_e = eisenstat.solve()
@@ -97,7 +98,7 @@ def test_eisenstat_form_gives_the_textbook_mic_pcg():
     ref = sim.ps.pressure.to_numpy()
     for p in (p_t, p_e):
         assert np.abs(p - ref).max() < 1e-7 * np.abs(ref).max()
-    short = PCGSolver(sim.fluid, 1e-10, 5, warm_start=False, eisenstat=True)
+    short = SerialPCG(sim.fluid, 1e-10, 5, warm_start=False, eisenstat=True)
     it_s, res_s = short.solve()
     assert it_s == 5 and res_s > 1e-6
     assert abs(res_s - _true_residual(sim)) < 1e-6 * res_s
@@ -140,15 +141,16 @@ def test_deflated_mic_pcg_gives_the_direct_solvers_pressure_in_fewer_iterations(
     sparse Cholesky pressure to 1e-7 relative like the undeflated solver. Stopped after 3 iterations, the
     residual it reports is the true |b - A p| / |b| of the pressure it returns (the recovery
     x = x~ + Z E^-1 Z^T (b - A x~) makes the true residual equal the deflated one)."""
-    from taichi_mps.fluid.ppe import DirectSolver, PCGSolver
+    from taichi_mps.pressure.direct import DirectSolver
+    from taichi_mps.pressure.pcg_serial import SerialPCG
     from taichi_mps.simulation import Simulation
 
     init_taichi("cpu", "f64", 2)
     sim = Simulation(case_from_dict(deep_column(tolerance=1e-10)))
     assert not sim.solver.deflate
     sim.step()
-    plain = PCGSolver(sim.fluid, 1e-10, 2000, warm_start=False)
-    deflated = PCGSolver(sim.fluid, 1e-10, 2000, warm_start=False, deflation_block=4)
+    plain = SerialPCG(sim.fluid, 1e-10, 2000, warm_start=False)
+    deflated = SerialPCG(sim.fluid, 1e-10, 2000, warm_start=False, deflation_block=4)
     it_p, res_p = plain.solve()
     p_p = sim.ps.pressure.to_numpy()
     it_d, res_d = deflated.solve()
@@ -160,7 +162,7 @@ def test_deflated_mic_pcg_gives_the_direct_solvers_pressure_in_fewer_iterations(
     ref = sim.ps.pressure.to_numpy()
     for p in (p_p, p_d):
         assert np.abs(p - ref).max() < 1e-7 * np.abs(ref).max()
-    short = PCGSolver(sim.fluid, 1e-10, 3, warm_start=False, deflation_block=4)
+    short = SerialPCG(sim.fluid, 1e-10, 3, warm_start=False, deflation_block=4)
     it_s, res_s = short.solve()
     assert it_s == 3 and res_s > 1e-6
     assert abs(res_s - _true_residual(sim)) < 1e-6 * res_s
@@ -185,7 +187,7 @@ def test_deflation_through_the_case_file_steps_like_the_plain_solver():
 def test_deflation_auto_and_bad_values():
     """deflation_block: auto is off for small systems, DEFLATION_BLOCK from DEFLATION_MIN_PARTICLES at either
     precision; 1, 65, jacobi or a direct solver are refused with the key named; f32 is accepted."""
-    from taichi_mps.fluid.ppe import DEFLATION_BLOCK, DEFLATION_MIN_PARTICLES, resolve_deflation_block
+    from taichi_mps.pressure import DEFLATION_BLOCK, DEFLATION_MIN_PARTICLES, resolve_deflation_block
     cfg = case_from_dict(small_case()).mps.pressure_solver
     assert cfg.deflation_block == "auto"
     assert resolve_deflation_block(cfg, 600) == 0
@@ -221,7 +223,7 @@ def test_f32_solver_reaches_1e8_and_deflates():
     bottomed out near 1e-6, and deflation keeps its gain: on this dam break (9k particles, after 5 steps, warm
     start) 31 iterations plain and 21 deflated on blocks of 4. The test asks for both solves within 1e-8 and for
     the deflated one in fewer than 0.8 x the plain count."""
-    from taichi_mps.fluid.ppe import PCGSolver
+    from taichi_mps.pressure.pcg_serial import SerialPCG
 
     with dam_break_f32("domain.particle_spacing=0.00249", "mps.pressure_solver.deflation_block=0") as sim:
         for _ in range(5):
@@ -233,7 +235,7 @@ def test_f32_solver_reaches_1e8_and_deflates():
             p0 = sim.ps.pressure.to_numpy()
             for block in (0, 4):
                 sim.ps.pressure.from_numpy(p0)
-                solver = PCGSolver(sim.fluid, 1e-8, 500, warm_start=True, deflation_block=block)
+                solver = SerialPCG(sim.fluid, 1e-8, 500, warm_start=True, deflation_block=block)
                 its[block] = solver.solve()
             sim.ps.pressure.from_numpy(p0)
             return orig()
@@ -275,15 +277,16 @@ def test_deflation_numbers_the_blocks_across_the_narrow_way():
     deep, 120 wide) column by column: there the envelopes are under a quarter of the grid's 33 blocks across
     (mean 4.6 blocks measured; 24.5 numbered row by row, the same 21 iterations), and the deflated solve still
     gives the sparse Cholesky pressure to 1e-7 relative in fewer iterations than the plain one (26)."""
-    from taichi_mps.fluid.ppe import DirectSolver, PCGSolver
+    from taichi_mps.pressure.direct import DirectSolver
+    from taichi_mps.pressure.pcg_serial import SerialPCG
     from taichi_mps.simulation import Simulation
 
     init_taichi("cpu", "f64", 2)
     for case, axis in ((deep_column(tolerance=1e-10), 1), (shallow_layer(tolerance=1e-10), 0)):
         sim = Simulation(case_from_dict(case))
         sim.step()
-        plain = PCGSolver(sim.fluid, 1e-10, 2000, warm_start=False)
-        deflated = PCGSolver(sim.fluid, 1e-10, 2000, warm_start=False, deflation_block=4)
+        plain = SerialPCG(sim.fluid, 1e-10, 2000, warm_start=False)
+        deflated = SerialPCG(sim.fluid, 1e-10, 2000, warm_start=False, deflation_block=4)
         it_p, _ = plain.solve()
         it_d, res_d = deflated.solve()
         p_d = sim.ps.pressure.to_numpy()
@@ -305,15 +308,15 @@ def test_deflation_beyond_its_capacity_or_storage_solves_undeflated(limit):
     splash room) in ``storage`` entries (sized for envelopes numbered row by row). A solve that finds more blocks
     in the system (a column), or envelopes that fit neither numbering (a shallow layer), runs plain MIC(0)-PCG
     (same iterations as the undeflated solver) and still reaches the tolerance."""
-    from taichi_mps.fluid.ppe import PCGSolver
+    from taichi_mps.pressure.pcg_serial import SerialPCG
     from taichi_mps.simulation import Simulation
 
     init_taichi("cpu", "f64", 2)
     case, value = (deep_column, 3) if limit == "capacity" else (shallow_layer, 10)
     sim = Simulation(case_from_dict(case(tolerance=1e-10)))
     sim.step()
-    plain = PCGSolver(sim.fluid, 1e-10, 2000, warm_start=False)
-    small = PCGSolver(sim.fluid, 1e-10, 2000, warm_start=False, deflation_block=4)
+    plain = SerialPCG(sim.fluid, 1e-10, 2000, warm_start=False)
+    small = SerialPCG(sim.fluid, 1e-10, 2000, warm_start=False, deflation_block=4)
     setattr(small.deflation, limit, value)   # before the first solve compiles it
     it_p, _ = plain.solve()
     it_s, res_s = small.solve()

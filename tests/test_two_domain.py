@@ -1,4 +1,4 @@
-"""Two domains and a separator: MIC(0)-PCG on two cores (taichi_mps/fluid/two_domain.py, issue 8).
+"""Two domains and a separator: MIC(0)-PCG on two cores (taichi_mps/pressure/two_domain.py).
 
 The elimination order lists domain 0, domain 1, then a separator ceil(re / l0) order cells wide, so no row of one
 domain couples to a row of the other. The two-worker kernel and its one-core twin do the same arithmetic in the
@@ -32,7 +32,7 @@ def assembled(sim, steps=3):
     fluid.predict(dt)
     ps.build_neighbour_list()
     fluid.assemble_ppe(dt)
-    ps.build_elimination_order()
+    sim.solver.ordering.build()
     return ps, fluid, sim.solver
 
 
@@ -55,19 +55,19 @@ def test_two_workers_give_the_one_core_bits_and_the_direct_pressure(deflation_bl
     with an entry in domain 1 (the workers' independence); then the same iterations and pressure bits from both
     kernels (also with a worker held back, below), a true residual within the tolerance and the direct solver's
     pressure to 1e-7 of its maximum."""
-    from taichi_mps.fluid.ppe import DirectSolver
-    from taichi_mps.fluid.two_domain import TwoDomainSolve
+    from taichi_mps.pressure.direct import DirectSolver
+    from taichi_mps.pressure.two_domain import TwoDomainSolve
     from taichi_mps.simulation import Simulation
 
     init_taichi("cpu", "f64", 2)
     sim = Simulation(dam_break("mps.pressure_solver.workers=2",
                                f"mps.pressure_solver.deflation_block={deflation_block}"))
-    assert sim.solver.workers == 2 and sim.ps.two_domains and sim.solver.deflate == (deflation_block > 0)
+    assert sim.solver.workers == 2 and sim.solver.ordering.two_domains and sim.solver.deflate == (deflation_block > 0)
     sim.solver.two_domain = TwoDomainSolve(sim.solver, hooks=True)   # the production kernel with the test hook in
     ps, fluid, solver = assembled(sim)
     out = solve_both(ps, solver)
-    _, n0, n1, ns = ps.domain_split.to_numpy()
-    m = ps.num_ordered[None]
+    _, n0, n1, ns = solver.ordering.domain_split.to_numpy()
+    m = solver.ordering.num_ordered[None]
     assert n0 + n1 + ns == m and min(n0, n1) > 0.9 * max(n0, n1) and ns < 0.15 * m, (n0, n1, ns)
     for q, row in enumerate(gathered_rows(solver, m)):   # the CSR the last (one-core) solve gathered
         if q < n0:
@@ -106,7 +106,7 @@ def test_a_timed_out_barrier_falls_back_to_one_core_with_the_same_bits():
     """Worker 1 holds its claimed share of phase 9 for 2^24 spins (the test hook), worker 0 never takes a share over
     and the spin limit is 2^12: worker 0 gives up waiting for it. The solve reports the abort, the solver solves the
     same system with the one-core kernel (same bits as a normal solve) and stays on one core."""
-    from taichi_mps.fluid.two_domain import TwoDomainSolve
+    from taichi_mps.pressure.two_domain import TwoDomainSolve
     from taichi_mps.simulation import Simulation
 
     init_taichi("cpu", "f64", 2)
@@ -156,7 +156,7 @@ def test_kernel_choice_follows_the_measured_cost():
     iteration (last 8) stays below one core's: one slow solve changes nothing, a lasting slow-down moves the run to
     one core within 5 solves; from there 3 two-worker solves are tried after 32 solves, then 64 while they lose, and
     the run goes back once they win; no second core: one core only."""
-    from taichi_mps.fluid.two_domain import KernelChoice
+    from taichi_mps.pressure.two_domain import KernelChoice
 
     c = KernelChoice(True)
     cost = {True: 1.0, False: 2.0}
@@ -183,7 +183,7 @@ def test_kernel_choice_follows_the_measured_cost():
 def test_workers_auto_and_bad_values():
     """workers: auto is 2 from TWO_DOMAIN_MIN_PARTICLES with 2+ threads on the CPU path, else 1; 3, 'two', jacobi,
     a direct solver or a GPU arch with 2 are refused with the key named."""
-    from taichi_mps.fluid.ppe import TWO_DOMAIN_MIN_PARTICLES, resolve_workers
+    from taichi_mps.pressure import TWO_DOMAIN_MIN_PARTICLES, resolve_workers
 
     cfg = dam_break().mps.pressure_solver
     assert cfg.workers == "auto"
@@ -204,22 +204,22 @@ def test_workers_auto_and_bad_values():
 
 def gathered_rows(solver, m):
     """The column indices of each of the m ordered rows of the solver's CSR: its strict lower part, then its strict
-    upper part (stored apart, ppe.PCGSolver.gather_rows)."""
+    upper part (stored apart, SerialPCG.gather_rows)."""
     cols = solver.col.to_numpy()
     parts = [getattr(solver, name).to_numpy()[:m] for name in ("row_start", "row_mid", "row_upper", "row_end")]
     return [np.concatenate([cols[a:b], cols[c:d]]) for a, b, c, d in zip(*parts)]
 
 
-def row_by_row_rank(ps) -> np.ndarray:
+def row_by_row_rank(o) -> np.ndarray:
     """Each particle's place in the unstaggered order the staggered one replaced: order cells row by row from the
     floor up (two domains: domain 0 x-ascending, domain 1 x-descending, then the separator row by row), particles of
     one cell by index (the stable counting sort); -1 for ghosts."""
-    key = ps.order_key.to_numpy()
-    nx = ps.order_shape[0]
-    rows = ps.num_order_cells // nx
+    key = o.order_key.to_numpy()
+    nx = o.order_shape[0]
+    rows = o.num_order_cells // nx
     cx, rest = key % nx, key // nx
-    if ps.two_domains:
-        s, w = int(ps.domain_split[0]), ps.separator_width
+    if o.two_domains:
+        s, w = int(o.domain_split[0]), o.separator_width
         place = np.where(cx < s, rest * s + cx,
                          np.where(cx >= s + w, s * rows + rest * (nx - s - w) + (nx - 1 - cx),
                                   (nx - w) * rows + rest * w + (cx - s)))
@@ -234,7 +234,7 @@ def row_by_row_rank(ps) -> np.ndarray:
 
 @pytest.mark.parametrize("workers", [1, 2])
 def test_staggered_rows_keep_every_coupled_pair_in_order(workers):
-    """The elimination order lists the rows of order cells in staggered pairs (ParticleSystem.staggered_place).
+    """The elimination order lists the rows of order cells in staggered pairs (EliminationOrder.staggered_place).
     Every pair of particles the PPE couples must come in the same sequence as in the row-by-row order: then both
     orders have the same strict lower triangle, so the same MIC(0) factor (each row's update runs over its own
     entries in list order) and the same iterations. What the stagger buys: in row-by-row order nearly every row
@@ -243,12 +243,13 @@ def test_staggered_rows_keep_every_coupled_pair_in_order(workers):
 
     init_taichi("cpu", "f64", 2)
     sim = Simulation(dam_break(f"mps.pressure_solver.workers={workers}"))
-    ps, _, solver = assembled(sim)
-    assert ps.two_domains == (workers == 2)
+    _, _, solver = assembled(sim)
+    o = solver.ordering
+    assert o.two_domains == (workers == 2)
     solver.solve()                                  # gathers the CSR in the elimination order
-    m = ps.num_ordered[None]
-    order = ps.order.to_numpy()[:m]
-    ref = row_by_row_rank(ps)
+    m = o.num_ordered[None]
+    order = o.order.to_numpy()[:m]
+    ref = row_by_row_rank(o)
     rows = gathered_rows(solver, m)
     q = np.repeat(np.arange(m), [len(r) for r in rows])
     c = np.concatenate(rows)
@@ -261,13 +262,13 @@ def test_staggered_rows_keep_every_coupled_pair_in_order(workers):
 
     before, now = chained_share(ref[order[q]], ref[order[c]]), chained_share(q, c)
     assert before > 0.8 and now < 0.35, (before, now)
-    # the layout the sweeps stream (ppe.PCGSolver.gather_rows): in each range of rows the lower parts follow each
+    # the layout the sweeps stream (SerialPCG.gather_rows): in each range of rows the lower parts follow each
     # other upwards, the upper parts downwards (each row's below the previous row's)
     starts, mids, uppers, ends = (getattr(solver, name).to_numpy()[:m]
                                   for name in ("row_start", "row_mid", "row_upper", "row_end"))
     cuts = [0, m]
-    if ps.two_domains:
-        _, n0, n1, _ = ps.domain_split.to_numpy()
+    if o.two_domains:
+        _, n0, n1, _ = o.domain_split.to_numpy()
         cuts = [0, n0, n0 + n1, m]
     for lo, hi in zip(cuts[:-1], cuts[1:]):
         assert np.array_equal(starts[lo + 1:hi], mids[lo:hi - 1])

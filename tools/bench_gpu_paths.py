@@ -69,7 +69,8 @@ def main():
     from taichi_mps.backend import init_taichi
     from taichi_mps.config import case_from_dict, load_case
     from taichi_mps.fluid.particles import ParticleSystem
-    from taichi_mps.fluid.ppe import PCGSolver
+    from taichi_mps.pressure.pcg_parallel import ParallelPCG
+    from taichi_mps.pressure.pcg_serial import SerialPCG
     from taichi_mps.simulation import Simulation
     from taichi_mps.solids.dem import DEM
 
@@ -112,9 +113,9 @@ def main():
     gsim.fluid.assemble_ppe(sim.dt)
     p0 = gsim.ps.pressure.to_numpy()
     ppe = {}
-    solvers = {"mic(0), serial (CPU path)": PCGSolver(gsim.fluid, 1e-8, 2000, serial=True),
-               "jacobi, parallel": PCGSolver(gsim.fluid, 1e-8, 2000, serial=False, preconditioner="jacobi"),
-               "multicolour ssor, parallel (GPU path)": PCGSolver(gsim.fluid, 1e-8, 2000, serial=False)}
+    solvers = {"mic(0), serial (CPU path)": SerialPCG(gsim.fluid, 1e-8, 2000),
+               "jacobi, parallel": ParallelPCG(gsim.fluid, 1e-8, 2000, preconditioner="jacobi"),
+               "multicolour ssor, parallel (GPU path)": ParallelPCG(gsim.fluid, 1e-8, 2000)}
     for name, s in solvers.items():
         def solve(s=s):
             gsim.ps.pressure.from_numpy(p0)

@@ -53,11 +53,12 @@ def fluid_permutation(ps, order: str, seed: int = 0):
         return slots, slots
     if order == "shuffled":
         return slots, np.random.default_rng(seed).permutation(slots)
-    if order == "rows":   # ParticleSystem.order_cell
+    if order == "rows":   # EliminationOrder.order_cell (taichi_mps/pressure/ordering.py)
+        shape = np.ceil((np.asarray(ps.box_hi) - ps.box_lo) / ps.l0).astype(np.int64)   # its order_shape
         c = np.floor((st["pos"][slots] - ps.box_lo) / ps.l0).astype(np.int64)
-        c = np.clip(c, 0, np.array(ps.order_shape) - 1)
-        key = c[:, 1] * ps.order_shape[0] + c[:, 0]
-        key = np.where(st["type"][slots] == GHOST, ps.num_order_cells, key)
+        c = np.clip(c, 0, shape - 1)
+        key = c[:, 1] * shape[0] + c[:, 0]
+        key = np.where(st["type"][slots] == GHOST, int(np.prod(shape)), key)
         return slots, slots[np.lexsort((slots, key))]
     c = np.floor((st["pos"][slots] - ps.box_lo) / ps.search_radius).astype(np.int64)
     key = c[:, 1] * ps.grid_shape[0] + c[:, 0]   # ParticleSystem.flat: x fastest

@@ -7,7 +7,7 @@
 Column H = 0.1 m, l0 = 5 mm, CMPS-HS, floor row sampled every step over [1 s, T]: the time mean of
 p / (rho g (H - y)) (hydrostatic error = mean - 1), its spatial scatter along the floor (pressure noise) and the
 spurious kinetic energy [J/m]. Each precision runs to 1e-8 (the default) and to 1e-6: in f32 the solver's vectors and
-sums are f64 (taichi_mps/fluid/wide.py), so it converges to 1e-8 too. Prints a table and writes JSON (--json).
+sums are f64 (taichi_mps/pressure/wide.py), so it converges to 1e-8 too. Prints a table and writes JSON (--json).
 """
 from __future__ import annotations
 

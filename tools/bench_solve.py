@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""The two-domain pressure solve alone (taichi_mps/fluid/two_domain.py): one captured dam-break system, solved
+"""The two-domain pressure solve alone (taichi_mps/pressure/two_domain.py): one captured dam-break system, solved
 again and again from a zero start on two workers and on one core, interleaved.
 
     python tools/bench_solve.py --sizes 9000 20000 40000 --repeat 30
@@ -53,7 +53,7 @@ def worker(cfg: dict) -> dict:
             times[name].append(1e3 * (time.perf_counter() - t0))
             iterations = int(out[0])
     if cfg.get("passes"):
-        passes = time_passes(td, sim.ps.num_ordered[None], cfg["pass_reps"])
+        passes = time_passes(td, solver.ordering.num_ordered[None], cfg["pass_reps"])
     row = {"size": cfg["size"], "particles": sim.fluid.ps.n, "iterations": iterations,
            "deflated": bool(getattr(solver, "deflate", False)), "package": str(Path(taichi_mps.__file__).parent)}
     for name, v in times.items():

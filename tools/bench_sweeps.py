@@ -19,7 +19,7 @@ Prints ns per row and sweep and writes JSON (``--json``). The sweeps load a colu
 entry per matrix entry; f32 halves the value's bytes but not the loads. Measured on a 2-core CPU machine (9k / 80k),
 with the rows row by row (before 2026-12-18's staggered order): f64 12.3 / 14.0, f32 values 12.3 / 13.0, all f32
 15.5 / 16.3, no recurrence 8.1 / 9.4 ns: the row-to-row recurrence added about half to what the loads cost alone.
-In the staggered order (``ParticleSystem.staggered_place``: no two consecutive rows couple), the same day: f64
+In the staggered order (``EliminationOrder.staggered_place``: no two consecutive rows couple), the same day: f64
 8.43 / 8.94, f32 values 9.23 / 9.38, all f32 11.07 / 11.46, no recurrence 7.90 / 9.08 ns. So the recurrence
 is gone, and f32 still gains nothing where the rows fit the caches.
 """

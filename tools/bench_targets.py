@@ -12,7 +12,7 @@ own process through ``tools/bench.py``'s workers, so the figures are the ones ``
 * throughput at 9k, 20k and 80k particles and the cost exponent k of ms/step ~ N^k over 5k-300k: ``--rounds``
   rounds, the sizes interleaved inside each round (the machine's speed drifts; every size sees every period);
 * f32 against f64: ``tools/bench.py --precision-race`` at 9k and 80k (alternating f64 / f32 blocks in one
-  process, both to 1e-8: f32 keeps its solver vectors in f64, taichi_mps/fluid/wide.py), the ratio f64 / f32 of
+  process, both to 1e-8: f32 keeps its solver vectors in f64, taichi_mps/pressure/wide.py), the ratio f64 / f32 of
   each round;
 * start-up: building the Simulation and the first step (``init_s`` + ``first_step_s``) at 9k in the rounds after
   the first, when the offline cache is warm;

@@ -83,7 +83,7 @@ def capture(spacing: float, warmup: int, systems: int, scheme: str, threads: int
             t0 = time.perf_counter()
             it, res = orig()
             holder["taichi_solve_s"] = time.perf_counter() - t0
-            holder["rank"] = ps.order_rank.to_numpy()
+            holder["rank"] = solver.ordering.order_rank.to_numpy()
             holder["taichi_iterations"], holder["taichi_residual"] = it, res
             return it, res
 
@@ -113,7 +113,7 @@ def reduced(s):
 
 
 def mic0(A, tau=0.995):
-    """MIC(0) of ptr ppe.PCGSolver.factor_mic: returns (L strict lower CSR, pdiag)."""
+    """MIC(0) of ptr SerialPCG.factor_mic: returns (L strict lower CSR, pdiag)."""
     import scipy.sparse as sp
     A = A.tocsr()
     m = A.shape[0]
@@ -267,7 +267,9 @@ def race(spacing: float, warmup: int, steps: int, repeats: int = 3, ages=(1, 5),
     with this step's hierarchy, solve with the hierarchy of ``age`` steps earlier), each timed ``repeats``
     times interleaved from the same warm start; the minimum of each is kept (the machine is shared)."""
     from taichi_mps.config import load_case
-    from taichi_mps.fluid.ppe import DEFLATION_BLOCK, AMGSolver, PCGSolver
+    from taichi_mps.pressure import DEFLATION_BLOCK
+    from taichi_mps.pressure.amg import AMGSolver
+    from taichi_mps.pressure.pcg_serial import SerialPCG as PCGSolver
     from taichi_mps.simulation import Simulation
 
     case = load_case(ROOT / "cases" / "dam_break.yaml",
@@ -386,7 +388,7 @@ def race_forms(spacing: float, warmup: int, steps: int, repeats: int = 5, scheme
     """Same process, same systems: MIC(0)-PCG in the textbook form (matrix product + two triangular sweeps
     per iteration) against Eisenstat's form (two sweeps, no product; what runs), each timed ``repeats``
     times interleaved from the same warm start; minimum kept. Also the largest pressure difference."""
-    from taichi_mps.fluid.ppe import PCGSolver
+    from taichi_mps.pressure.pcg_serial import SerialPCG as PCGSolver
 
     sim = warm_dam_break(spacing, scheme, warmup)
     cfg = sim.case.mps.pressure_solver
@@ -409,7 +411,7 @@ def race_deflation(spacing: float, warmup: int, steps: int, repeats: int, blocks
     """Same process, same systems: MIC(0)-PCG (Eisenstat's form) with subdomain deflation on blocks of each
     size in ``blocks`` (0 = none), each timed ``repeats`` times interleaved from the same warm start, minimum
     kept; iterations, coarse unknowns and the largest pressure difference from the undeflated solve."""
-    from taichi_mps.fluid.ppe import PCGSolver
+    from taichi_mps.pressure.pcg_serial import SerialPCG as PCGSolver
 
     sim = warm_dam_break(spacing, scheme, warmup, ["mps.pressure_solver.deflation_block=0"])
     cfg = sim.case.mps.pressure_solver
@@ -434,7 +436,7 @@ def tau_scan(case_path, overrides, warmup: int, steps: int, taus):
     ``steps`` steps after ``warmup`` of the case, each system solved from the same warm start by one solver per
     tau (the run goes on with the configured one)."""
     from taichi_mps.config import load_case
-    from taichi_mps.fluid.ppe import PCGSolver
+    from taichi_mps.pressure.pcg_serial import SerialPCG as PCGSolver
     from taichi_mps.simulation import Simulation
 
     case = load_case(case_path, list(overrides))

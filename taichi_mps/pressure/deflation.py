@@ -35,12 +35,13 @@ import taichi as ti
 class BlockDeflation:
     """Coarse space of blocks of the elimination-order grid; fields sized once from that grid."""
 
-    def __init__(self, ps, block: int):
+    def __init__(self, ps, ordering, block: int):
         self.ps = ps
+        self.ordering = ordering   # the solver's elimination order (ordering.py)
         self.block = int(block)
         dim = ps.dim
         self.dim = dim
-        shape = ps.order_shape
+        shape = ordering.order_shape
         self.block_shape = tuple(int(math.ceil(s / self.block)) for s in shape)
         self.num_blocks = int(np.prod(self.block_shape))
         reach = int(math.floor(ps.search_radius / ps.l0)) + 1        # neighbour cells apart, per axis
@@ -82,13 +83,13 @@ class BlockDeflation:
     # set-up ---------------------------------------------------------------------------------------
     @ti.func
     def block_key(self, i):
-        """Row-major key of the block holding particle i's elimination-order cell (ps.order_key)."""
-        k = self.ps.order_key[i]
+        """Row-major key of the block holding particle i's elimination-order cell (ordering.order_key)."""
+        k = self.ordering.order_key[i]
         key = 0
         stride = 1
         for d in ti.static(range(self.dim)):
-            c = k % self.ps.order_shape[d]
-            k = k // self.ps.order_shape[d]
+            c = k % self.ordering.order_shape[d]
+            k = k // self.ordering.order_shape[d]
             key += (c // self.block) * stride
             stride *= self.block_shape[d]
         return key
@@ -122,8 +123,8 @@ class BlockDeflation:
             self.line_count[j] = 0
         for q in range(m):
             key = -1
-            if solver.f.in_system[self.ps.order[q]]:
-                key = self.block_key(self.ps.order[q])
+            if solver.f.in_system[self.ordering.order[q]]:
+                key = self.block_key(self.ordering.order[q])
                 if self.coarse_of_key[key] != 0:         # the block's first row: count it in its slabs
                     self.coarse_of_key[key] = 0
                     rest = key
@@ -273,7 +274,7 @@ class BlockDeflation:
                 for q in range(m):                     # back to the block keys, then numbered row by row
                     c = self.block_of[q]
                     if c >= 0:
-                        self.block_of[q] = self.block_key(self.ps.order[q])
+                        self.block_of[q] = self.block_key(self.ordering.order[q])
                 slow = self.dim - 1
                 k = self.number_blocks(m, slow)
                 self.assemble_w(solver, m, k)

@@ -1,12 +1,12 @@
 """MIC(0)-PCG in Eisenstat's form on two CPU cores: two domains and a separator.
 
-The elimination order (``ParticleSystem.two_domains``) lists the rows of domain 0 (order-cell columns left of a
+The elimination order (``EliminationOrder.two_domains``, ordering.py) lists the rows of domain 0 (order-cell columns left of a
 split column s), then domain 1 (columns from s + w on), then the separator (the w = ceil(search radius / l0)
 columns between): no row of one domain couples to a row of the other, so the MIC(0) factor and both triangular
 sweeps of each domain are independent, and only the separator's rows wait for both. s balances the two domains'
 particles. Both domains are ordered row by row from the floor up, domain 0 x-ascending and domain 1 x-descending, so
-that each sweeps towards the separator (``ParticleSystem.two_domain_key``), the rows in staggered pairs so that no
-two consecutive rows couple (``ParticleSystem.staggered_place``: the same factor). This is MIC(0) of the same matrix in
+that each sweeps towards the separator (``EliminationOrder.two_domain_key``), the rows in staggered pairs so that no
+two consecutive rows couple (``EliminationOrder.staggered_place``: the same factor). This is MIC(0) of the same matrix in
 another order (one level of nested dissection): 6-10 % more iterations than the one-domain order at 9k-20k
 particles (33 against 31 at 9k, 42 against 38 at 20k; 30 / 34 against 31 / 33 deflated at 80k / 300k), on two cores
 instead of one. With domain 1 x-ascending like domain 0, the separator lay behind domain 1's sweep: 38, 49, 36 and
@@ -39,7 +39,7 @@ Taichi's LLVM code, as are the arrival counter and the other flags, so the store
   core, or another process held one, each wait lasted a scheduler time slice;
 * a sync point waits until both shares of the phase are done (an arrival counter). A worker that waits more than
   ``SPIN_LIMIT`` spins (seconds: the other was descheduled inside a share that long) raises a shared abort flag;
-  both leave, and the solver runs the one-core kernel on the same system instead (``PCGSolver.solve``). The
+  both leave, and the solver runs the one-core kernel on the same system instead (``SerialPCG.solve``). The
   two-worker kernel leaves the pressure field alone (``scatter_solution`` copies the solution after it), so that
   fallback starts from the same warm start.
 
@@ -76,7 +76,7 @@ OFF, SOLO = 0, 1   # slots of a worker's row of state
 
 @ti.data_oriented
 class TwoDomainSolve:
-    """The two-worker kernel of a ``PCGSolver`` (its serial CSR fields, MIC(0) in Eisenstat's form, deflated or not)."""
+    """The two-worker kernel of a ``SerialPCG`` (its serial CSR fields, MIC(0) in Eisenstat's form, deflated or not)."""
 
     def __init__(self, solver, spin_limit: int = SPIN_LIMIT, hooks: bool = False):
         """spin_limit: a test lowers it to force an abort. hooks: compile the test hook ``hold`` in (worker 1 holds
@@ -84,6 +84,7 @@ class TwoDomainSolve:
         after claiming it, for hold[2] spins, when hold[1] = 2); off, it costs nothing."""
         self.s = solver
         self.ps = solver.ps
+        self.ordering = solver.ordering
         self.spin_limit = int(spin_limit)
         self.hooks = bool(hooks)
         self.hold = (0, 0, 0)
@@ -355,9 +356,9 @@ class TwoDomainSolve:
     @ti.func
     def rows(self, w) -> ti.types.vector(4, ti.i32):
         """[lo, hi) of worker w's domain and [slo, shi) of its share of the separator (worker 0: all of it)."""
-        n0 = self.ps.domain_split[1]
-        n01 = n0 + self.ps.domain_split[2]
-        out = ti.Vector([0, n0, n01, self.ps.num_ordered[None]])
+        n0 = self.ordering.domain_split[1]
+        n01 = n0 + self.ordering.domain_split[2]
+        out = ti.Vector([0, n0, n01, self.ordering.num_ordered[None]])
         if w == 1:
             out = ti.Vector([n0, n01, n01, n01])
         return out
@@ -468,7 +469,7 @@ class TwoDomainSolve:
         if ti.static(self.s.deflate):                # the serial steps (share 0)
             if w == 0:
                 if phase == DEF_SETUP:
-                    m = self.ps.num_ordered[None]
+                    m = self.ordering.num_ordered[None]
                     self.sync[ABORT + 4] = self.s.deflation.setup(self.s, m)
                     if self.sync[ABORT + 4]:
                         self.s.deflation.solve_restricted(self.s.r, m)
@@ -476,7 +477,7 @@ class TwoDomainSolve:
                     self.s.deflation.combine_workers()
                     self.s.deflation.solve_coarse()
                 elif phase == DEF_SOLVE:
-                    self.s.deflation.solve_restricted(self.s.Ap, self.ps.num_ordered[None])
+                    self.s.deflation.solve_restricted(self.s.Ap, self.ordering.num_ordered[None])
 
     @ti.func
     def solve(self, me, two, tol, max_it, warm):
