@@ -110,7 +110,7 @@ def _add_frames_parser(sub) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     try:
-        from . import interrupt
+        from .run import interrupt
 
         interrupt.install()
         return _main(argv)
@@ -157,7 +157,7 @@ def _main(argv: list[str] | None = None) -> int:
         print(f"taichi-mps: {args.case}: {exc}", file=sys.stderr)
         return 2
     if args.command == "validate":
-        from .limits import case_warnings
+        from .case.limits import case_warnings
         for msg in case_warnings(case):
             print(f"taichi-mps: warning: {msg}", file=sys.stderr)
         if args.print:
@@ -166,7 +166,7 @@ def _main(argv: list[str] | None = None) -> int:
         return 0
     from .io.output import CheckpointError
     from .io.rundir import OutputDirError
-    from .runner import EXIT_IO, Runner
+    from .run.runner import EXIT_IO, Runner
     try:
         runner = Runner(case, out_dir=args.output, restart=args.restart, command_line=["taichi-mps"] + argv,
                         overwrite=args.overwrite)

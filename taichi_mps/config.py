@@ -442,7 +442,7 @@ def _build_dataclass(cls, value, path: str, errors: list[str]):
 def _check_case(case: CaseConfig, errors: list[str]):
     from .geometry import expand_cylinders, cylinder_overlaps
 
-    from .limits import check_magnitudes
+    from .case.limits import check_magnitudes
     if check_magnitudes(case, errors):
         return   # the checks below would compute with the absurd value
     d = case.domain
@@ -541,7 +541,7 @@ def _check_case(case: CaseConfig, errors: list[str]):
                 if c.stack.spacing is not None and c.stack.spacing < c.stack.diameter:
                     errors.append(f"{key}.stack.spacing: {c.stack.spacing} < diameter {c.stack.diameter} (overlap)")
                     ok = False
-                from .limits import MAX_CYLINDERS
+                from .case.limits import MAX_CYLINDERS
                 if ok and sum(c.stack.rows) > MAX_CYLINDERS:
                     errors.append(f"{key}.stack.rows: {sum(c.stack.rows):,} cylinders (limit {MAX_CYLINDERS:,})")
                     ok = False
@@ -597,7 +597,7 @@ def _check_case(case: CaseConfig, errors: list[str]):
                               f"covers too few particles to carry a force): use domain.particle_spacing <= "
                               f"{2 * r / MIN_RESOLUTION:.4g}")
                 break
-    from .limits import check_limits
+    from .case.limits import check_limits
     check_limits(case, errors)
 
 
@@ -657,7 +657,7 @@ def parse_override(text: str) -> tuple[list, Any]:
         parts.append(int(token) if digits.isascii() and digits.isdigit() else token)   # [-1]: the last item
     if not parts:
         raise ConfigError([f"--set {text!r}: empty key"])
-    from .safeyaml import YamlLimitError, safe_load
+    from .case.safeyaml import YamlLimitError, safe_load
     try:
         value = safe_load(raw)
     except YamlLimitError as exc:
@@ -795,7 +795,7 @@ def case_from_dict(data: Any, overrides: list[str] = ()) -> CaseConfig:
 
 
 def load_case(path: str | Path, overrides: list[str] = ()) -> CaseConfig:
-    from .safeyaml import YamlLimitError, read_limited, safe_load
+    from .case.safeyaml import YamlLimitError, read_limited, safe_load
 
     path = Path(path)
     if not path.exists():   # pipes and /dev/stdin are not regular files, but readable

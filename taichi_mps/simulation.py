@@ -26,8 +26,8 @@ from .backend import init_from_config
 from .config import CaseConfig
 from .geometry import (DUMMY, FLUID, SOLID, WALL, block_particles, expand_cylinders, gate_particles,
                        tank_particles)
-from .invariants import bodies_outside
-from .limits import VISCOUS_DT_FACTOR
+from .run.invariants import bodies_outside
+from .case.limits import VISCOUS_DT_FACTOR
 
 # Liquid depth in particle spacings above which the CMPS pair sum without a background gets a warning: the dam break
 # (cases/dam_break.yaml, tools/deep_column.py to 0.3 s) held at H/l0 = 73, 83 and 91 (3 runs each at 83 and 91),
@@ -141,7 +141,7 @@ class Simulation:
         if case.fluid is not None:
             self._build_fluid()
         if self.gpu_paths:
-            from .status import StepStatus
+            from .backend.status import StepStatus
             self.status = StepStatus(self.ps, self.fluid, self.dem, case.domain.tank.width, self._body_top)
         self.notes = self._step_limit_notes()   # logged by the runner once its log is set up
 
@@ -521,7 +521,7 @@ class Simulation:
     def _check_status(self, dt: float):
         """The GPU path's stop checks from one status read, in the CPU path's order and words: neighbour
         overflow, liquid speed, lost particles, then the bodies."""
-        from .status import BODY_OUT, BODY_SPEED_SQ, FLUID_SPEED_SQ, LOST, OVERFLOW
+        from .backend.status import BODY_OUT, BODY_SPEED_SQ, FLUID_SPEED_SQ, LOST, OVERFLOW
         v = self.status.read()
         if self.fluid is not None:
             if v[OVERFLOW]:

@@ -9,7 +9,7 @@ the tests (which state the tolerances) and the benchmarks in tools/ (which print
 * :func:`coupled_case`: a tank of water with disks coupled by one model, the case the coupled scenarios of the
   tests (tests/scenarios.py) and the stability map (:mod:`taichi_mps.studies.stability`) are built on.
 
-The figures of a finished run's output folder are in :mod:`taichi_mps.analysis`, the reference data in
+The figures of a finished run's output folder are in :mod:`taichi_mps.io.analysis`, the reference data in
 :mod:`taichi_mps.data`.
 """
 from __future__ import annotations
@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .analysis import free_surface_level
+from .io.analysis import free_surface_level
 from .config import case_from_dict
 from .data import read_buchner_p1
 from .geometry import FLUID, WALL

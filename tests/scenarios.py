@@ -3,7 +3,7 @@ state the tolerances.
 
 The scenarios the benchmarks in tools/ share with the tests (the Martin & Moyce surge, the still tank and
 column, the Buchner impact) and :func:`coupled_case`, the case the coupled scenarios here are built on, are in
-:mod:`taichi_mps.validation`; the figures of a run's output folder in :mod:`taichi_mps.analysis`.
+:mod:`taichi_mps.validation`; the figures of a run's output folder in :mod:`taichi_mps.io.analysis`.
 """
 from __future__ import annotations
 
@@ -12,9 +12,9 @@ import math
 import numpy as np
 
 from helpers import CASES_DIR
-from taichi_mps.analysis import archimedes_draft, clusters, free_surface_level, wall_counts
 from taichi_mps.config import case_from_dict, load_case
 from taichi_mps.geometry import FLUID
+from taichi_mps.io.analysis import archimedes_draft, clusters, free_surface_level, wall_counts
 from taichi_mps.simulation import Simulation
 from taichi_mps.validation import coupled_case
 
@@ -181,7 +181,7 @@ def resting_cylinder(model: str, D_over_l0: float = 4.0, T: float = 0.3, threads
 
 def zhang_groups(model: str, l0: float = 0.0025, threads: int = 2, times=(0.1, 0.3, 0.5)) -> dict:
     """cases/dam_break_cylinders.yaml with ``model`` at spacing l0: at each time the cylinder groups along
-    x (taichi_mps.analysis.clusters: a surface gap wider than D starts a group) and the counts at the left
+    x (taichi_mps.io.analysis.clusters: a surface gap wider than D starts a group) and the counts at the left
     (wall gap <= 3 D) and right (<= 2 D) walls."""
     case = load_case(CASES_DIR / "dam_break_cylinders.yaml",
                      [f"domain.particle_spacing={l0}", f"coupling.model={model}", f"backend.threads={threads}"])

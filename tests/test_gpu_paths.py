@@ -1,9 +1,9 @@
 """The GPU code paths of the step, run on the CPU arch (no GPU was available to this project's tests).
 
 ``Simulation(case, gpu_paths=True)`` compiles what a CUDA run compiles: the parallel counting sorts of the
-neighbour grid (and of the elimination order) and of the DEM broad phase (taichi_mps/sorting.py), the
+neighbour grid (and of the elimination order) and of the DEM broad phase (taichi_mps/backend/sorting.py), the
 parallel PCG with its multicolour SSOR preconditioner, the per-sub-step parallel DEM kernel, and the stop
-checks gathered into one status read per step (taichi_mps/status.py).
+checks gathered into one status read per step (taichi_mps/backend/status.py).
 
 * The sorts must give the serial sorts' lists bit-for-bit (same cell lists, same neighbour lists).
 * The parallel PCG (both preconditioners) must give the direct solver's pressure to the tolerance of

@@ -17,7 +17,7 @@ from pathlib import Path
 import pytest
 import yaml
 
-from taichi_mps import limits, safeyaml
+from taichi_mps.case import limits, safeyaml
 from taichi_mps.config import CaseConfig, ConfigError, case_from_dict, load_case
 
 from helpers import CASES_DIR, ENV, cli  # noqa: E402,F401

@@ -352,10 +352,10 @@ def test_dem_only_step_below_dt_min_is_a_divergence_not_a_crash(tmp_path):
     import dataclasses
     import math
 
-    from taichi_mps import limits
+    from taichi_mps.case import limits
     from taichi_mps.config import case_from_dict
     from taichi_mps.geometry import expand_cylinders
-    from taichi_mps.runner import Runner, setup_logging
+    from taichi_mps.run.runner import Runner, setup_logging
     from taichi_mps.simulation import Simulation
 
     data = {k: v for k, v in TINY.items() if k != "fluid"}
@@ -394,7 +394,7 @@ def test_a_damaged_newest_checkpoint_is_not_the_advice(base, tmp_path):
 
 def test_double_ctrl_c_before_any_checkpoint_says_there_is_none(tmp_path):
     from taichi_mps.config import case_from_dict
-    from taichi_mps.runner import Runner, setup_logging
+    from taichi_mps.run.runner import Runner, setup_logging
 
     case = case_from_dict(dict(TINY, time={"end": 1.0}))
     r = Runner(case, out_dir=tmp_path / "o")

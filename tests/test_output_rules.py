@@ -216,7 +216,7 @@ def test_a_file_where_a_folder_should_be(base_run, tmp_path):
 
 def test_disk_full_exits_3_and_keeps_the_last_checkpoint(tmp_path, monkeypatch):
     """In-process: the third VTU write fails with ENOSPC."""
-    from taichi_mps import runner as runner_mod
+    from taichi_mps.run import runner as runner_mod
     from taichi_mps.config import case_from_dict
 
     case = case_from_dict(dict(TINY, output=dict(TINY["output"], vtu=True)))
@@ -245,7 +245,7 @@ def test_disk_full_exits_3_and_keeps_the_last_checkpoint(tmp_path, monkeypatch):
 def test_sigint_survives_taichi_and_a_swallowed_one_is_not_lost(tmp_path):
     code = (
         "import os, signal, sys\n"
-        "from taichi_mps import interrupt\n"
+        "from taichi_mps.run import interrupt\n"
         "interrupt.install()\n"
         "import taichi_mps.backend\n"          # imports taichi
         "assert signal.getsignal(signal.SIGINT) is interrupt._handler\n"
@@ -292,7 +292,7 @@ def test_ctrl_c_during_set_up_exits_130_and_writes_nothing(base_run, tmp_path):
 
 def test_viscous_and_dem_step_limits_are_applied_and_said(tmp_path):
     from taichi_mps.config import case_from_dict, load_case
-    from taichi_mps.limits import VISCOUS_DT_FACTOR
+    from taichi_mps.case.limits import VISCOUS_DT_FACTOR
     from taichi_mps.simulation import Simulation
 
     case = case_from_dict(dict(TINY, fluid=dict(TINY["fluid"], kinematic_viscosity=10.0)))

@@ -38,7 +38,7 @@ def test_version_is_written_once():
     assert f"\nversion: {taichi_mps.__version__}\n" in cff
 
 
-EXIT_CODES = {0, 1, 2, 3, 130}   # cli.py, runner.py (EXIT_IO), io/report.py, io/frames.py, docs/cli.md
+EXIT_CODES = {0, 1, 2, 3, 130}   # cli.py, run/runner.py (EXIT_IO), io/report.py, io/frames.py, docs/cli.md
 
 
 @pytest.mark.parametrize("argv", [["--help"], ["run", "--help"]], ids=["top", "run"])
@@ -74,7 +74,7 @@ def test_sweep_packages_are_an_extra_that_the_tests_pull_in():
 def test_run_and_report_import_neither_dask_nor_pyarrow():
     """What ``make run`` uses (run, report, frames) and the CLI's parser load no module of the extra sweep."""
     code = ("import sys\n"
-            "import taichi_mps.cli, taichi_mps.runner, taichi_mps.io.report, taichi_mps.io.frames\n"
+            "import taichi_mps.cli, taichi_mps.run.runner, taichi_mps.io.report, taichi_mps.io.frames\n"
             "import taichi_mps.studies.sweep, taichi_mps.studies.stability\n"
             "taichi_mps.cli._parser()\n"
             "print(sorted(m for m in sys.modules if m.split('.')[0] in ('dask', 'distributed', 'pyarrow')))\n")

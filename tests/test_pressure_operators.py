@@ -102,7 +102,7 @@ def test_deep_dam_break_holds_with_smoothed_background():
     (the default's reached 0.1 at t = 0.01 s and 1 before it blew up)."""
     from taichi_mps.config import load_case
     from taichi_mps.geometry import FLUID
-    from taichi_mps.runner import next_output_time
+    from taichi_mps.run.runner import next_output_time
     from taichi_mps.simulation import Simulation
 
     case = load_case("cases/dam_break.yaml", ["domain.particle_spacing=0.00125", "backend.threads=1", "time.end=0.015",

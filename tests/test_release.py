@@ -8,10 +8,10 @@ import pytest
 
 os.environ.setdefault("TI_SKIP_VERSION_CHECK", "ON")
 
-from taichi_mps.analysis import LIQUID_LOSS_WARN, load_run, read_csv_columns  # noqa: E402
 from taichi_mps.config import ConfigError, case_from_dict  # noqa: E402
+from taichi_mps.io.analysis import LIQUID_LOSS_WARN, load_run, read_csv_columns  # noqa: E402
 from taichi_mps.io.report import liquid_lost_cell  # noqa: E402
-from taichi_mps.runner import Runner, setup_logging  # noqa: E402
+from taichi_mps.run.runner import Runner, setup_logging  # noqa: E402
 
 CASE = {
     "name": "release",

@@ -152,7 +152,7 @@ def test_coupled_overlap_mixed_with_reorder():
 def test_vtu_has_particle_ids(tmp_path):
     """The particle VTU carries point data ``id`` (int), a permutation of 0..n-1 that follows each particle."""
     import meshio
-    from taichi_mps import runner as runner_mod
+    from taichi_mps.run import runner as runner_mod
     case = load_case(CASES_DIR / "dam_break.yaml", ["domain.particle_spacing=0.008", "backend.threads=1",
                                                     "mps.reorder_every=2", "time.end=0.01", "output.interval=0.01",
                                                     "output.frames.enabled=false", "output.progress=false"])

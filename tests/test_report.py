@@ -1,4 +1,4 @@
-"""``taichi-mps report`` and taichi_mps.analysis: clustering and wall counts on synthetic positions, the
+"""``taichi-mps report`` and taichi_mps.io.analysis: clustering and wall counts on synthetic positions, the
 report of two tiny runs (the cylinder dam break at l0 = 2.5 mm and the dry collapse, 0.12 s each) and
 bad input."""
 from __future__ import annotations
@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from taichi_mps.analysis import clusters, nearest_index, wall_counts, wall_gaps
+from taichi_mps.io.analysis import clusters, nearest_index, wall_counts, wall_gaps
 from taichi_mps.cli import main
 
 REPO = Path(__file__).resolve().parents[1]
@@ -225,7 +225,7 @@ def test_front_against_martin_moyce_finds_a_start_delay():
     delay is 0.2 and the error after it is ~0."""
     import math
 
-    from taichi_mps.analysis import RunData, front_against_martin_moyce
+    from taichi_mps.io.analysis import RunData, front_against_martin_moyce
     from taichi_mps.data import read_martin_moyce
 
     a, l0, g = 0.05715, 0.005715, 9.81

@@ -14,9 +14,9 @@ os.environ.setdefault("TI_SKIP_VERSION_CHECK", "ON")
 
 from helpers import CASES_DIR  # noqa: E402
 
-from taichi_mps.analysis import read_csv_columns  # noqa: E402
 from taichi_mps.config import load_case  # noqa: E402
-from taichi_mps.runner import Runner, setup_logging  # noqa: E402
+from taichi_mps.io.analysis import read_csv_columns  # noqa: E402
+from taichi_mps.run.runner import Runner, setup_logging  # noqa: E402
 
 CASES = sorted(CASES_DIR.glob("*.yaml"))
 T_END = 0.002

@@ -1,4 +1,4 @@
-"""Stability invariants (taichi_mps/invariants.py, the scenes of taichi-mps stability).
+"""Stability invariants (taichi_mps/run/invariants.py, the scenes of taichi-mps stability).
 
 Each invariant function is tested on a constructed bad state (so that it can fail), then a subset of the
 stability map: fluid only (splash, both schemes), solids only (touching at start with k_n high and e = 0.05;
@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from helpers import cli
-from taichi_mps import invariants as inv
+from taichi_mps.run import invariants as inv
 from taichi_mps.geometry import FLUID
 from taichi_mps.studies.stability import run_stability_point, stability_case
 

@@ -1,4 +1,4 @@
-"""The validation figures the sweep reports for single-purpose runs (taichi_mps.analysis): the still-water
+"""The validation figures the sweep reports for single-purpose runs (taichi_mps.io.analysis): the still-water
 pressure error, the floating draft against Archimedes and the settling disk's terminal speed, on synthetic
 run folders whose answers are known in closed form; and the sweep's choice of the error per kind of run."""
 from __future__ import annotations
@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 import yaml
 
-from taichi_mps.analysis import (archimedes_draft, floating_figures, free_surface_level, hydrostatic_figures,
-                                 is_still_water, load_run, settling_figures)
+from taichi_mps.io.analysis import (archimedes_draft, floating_figures, free_surface_level, hydrostatic_figures,
+                                    is_still_water, load_run, settling_figures)
 from taichi_mps.io.output import VtuSeries, write_vtu
 from taichi_mps.studies import sweep
 

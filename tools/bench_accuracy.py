@@ -53,7 +53,7 @@ def main():
     args = ap.parse_args()
     import yaml
     extra = {k: yaml.safe_load(v) for k, v in (kv.split("=", 1) for kv in args.mps)}
-    from taichi_mps.analysis import rms_rel
+    from taichi_mps.io.analysis import rms_rel
     from taichi_mps.data import read_martin_moyce
 
     T, Zref = read_martin_moyce()

@@ -102,7 +102,7 @@ def dam_break(args):
     from taichi_mps.backend import init_taichi
     from operator_checks import dam_break_misflags
 
-    from taichi_mps.analysis import rms_rel
+    from taichi_mps.io.analysis import rms_rel
     from taichi_mps.data import read_martin_moyce
     from taichi_mps.validation import surge_front
 

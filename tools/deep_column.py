@@ -31,7 +31,7 @@ os.environ.setdefault("TI_SKIP_VERSION_CHECK", "ON")
 def run(l0: float, T: float, overrides: list[str]) -> dict:
     from taichi_mps.config import load_case
     from taichi_mps.geometry import FLUID
-    from taichi_mps.runner import next_output_time
+    from taichi_mps.run.runner import next_output_time
     from taichi_mps.simulation import Simulation, SimulationDiverged
 
     case = load_case(ROOT / "cases" / "dam_break.yaml",

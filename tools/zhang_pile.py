@@ -66,7 +66,7 @@ def _pile_pressure(sim) -> tuple[float, float, float]:
 
 
 def release(overrides: list[str]) -> dict:
-    from taichi_mps.analysis import clusters, wall_counts
+    from taichi_mps.io.analysis import clusters, wall_counts
     case, sim = _sim(overrides)
     W = case.domain.tank.width
     out, F = {"overrides": overrides}, []

@@ -26,7 +26,7 @@ import taichi as ti
 
 from ..backend import numpy_float
 from ..geometry import DUMMY, FLUID, GHOST, WALL  # noqa: F401  (re-exported for kernels)
-from ..sorting import parallel_counting_sort, scan_blocks
+from ..backend.sorting import parallel_counting_sort, scan_blocks
 
 
 class NeighbourOverflow(RuntimeError):

@@ -11,7 +11,7 @@ the VTU series; nothing is simulated) and writes into REPORT_DIR:
   ``ppe_iterations.png``: matplotlib (Agg) plots, one line per run;
 - ``report.md``: the table of figures (one column per run) and the definitions behind them.
 
-The figures are those of :mod:`taichi_mps.analysis`. Bad input (a missing folder, a folder that is not a
+The figures are those of :mod:`taichi_mps.io.analysis`. Bad input (a missing folder, a folder that is not a
 run, a run without output) stops everything before the first file is written: exit 2 with a message that
 names the folder. Every file is written atomically.
 """
@@ -25,8 +25,8 @@ from typing import Optional, Sequence
 
 import numpy as np
 
-from ..analysis import (LIQUID_LOSS_WARN, LEFT_WALL_D, RIGHT_WALL_D, SNAPSHOT_TIMES, RunData, RunDataError, clusters, figures,
-                        load_run, nearest_index)
+from .analysis import (LIQUID_LOSS_WARN, LEFT_WALL_D, RIGHT_WALL_D, SNAPSHOT_TIMES, RunData, RunDataError, clusters, figures,
+                       load_run, nearest_index)
 from .output import atomic_path, atomic_write_text
 
 DPI = 100

@@ -15,7 +15,7 @@ import numpy as np
 import taichi as ti
 
 from ..geometry import GHOST
-from ..sorting import parallel_counting_sort, scan_blocks
+from ..backend.sorting import parallel_counting_sort, scan_blocks
 
 
 @ti.data_oriented

@@ -53,8 +53,8 @@ import taichi as ti
 from .gates import GateMotion, gate_kinematics
 from ..backend import numpy_float
 from ..geometry import expand_cylinders
-from ..limits import collision_time, damping_ratio  # noqa: F401  (pure: validation computes the sub-step too)
-from ..sorting import parallel_counting_sort, scan_blocks
+from ..case.limits import collision_time, damping_ratio  # noqa: F401  (pure: validation computes the sub-step too)
+from ..backend.sorting import parallel_counting_sort, scan_blocks
 
 BIG = 1.0e30                 # "infinite" extent of the tank walls
 FUSED_MAX_BODIES = 1500      # CPU: fuse all sub-steps into one serial kernel below this many bodies
@@ -120,7 +120,7 @@ class DEM:
             raise ValueError(f"DEM mode must be 'auto', 'fused' or 'parallel', got {mode!r}")
         self.mode = mode
         # broad-phase grid: the serial counting sort on the CPU and in the fused kernel, the parallel one
-        # (same cell lists, taichi_mps.sorting) on GPUs or on request in parallel mode
+        # (same cell lists, taichi_mps.backend.sorting) on GPUs or on request in parallel mode
         if parallel_sort is None:
             parallel_sort = not (cfg.arch in (ti.x64, ti.arm64))
         self.parallel_sort = bool(parallel_sort) and mode == "parallel"
@@ -212,7 +212,7 @@ class DEM:
     @ti.func
     def _build_grid(self):
         """Counting sort of bodies into cells: within a cell ids ascend (deterministic). Serial in body order,
-        or the parallel sort of taichi_mps.sorting (same lists) with ``parallel_sort``."""
+        or the parallel sort of taichi_mps.backend.sorting (same lists) with ``parallel_sort``."""
         if ti.static(self.parallel_sort):
             for i in range(self.n):
                 self.cell_of[i] = self._cell_id(self.pos[i])

@@ -1,5 +1,5 @@
 """Stability map: small scenes across the extremes, each judged by the invariants of
-taichi_mps/invariants.py, as a table (CSV + markdown) and a PNG map.
+taichi_mps/run/invariants.py, as a table (CSV + markdown) and a PNG map.
 
     taichi-mps stability --quick                 # ~30 points, a few minutes -> out/stability_quick/
     taichi-mps stability -o out/stability        # the full map (~140 points)
@@ -171,7 +171,7 @@ def stability_case(scene: str, *, scheme: str = "cmps-hs", model: str = "overlap
 
 
 def run_stability_point(case, velocities=None, sample_every: int = 5, keep_sim: bool = False) -> dict:
-    """Run ``case`` to time.end, sampling the invariants (:mod:`taichi_mps.invariants`) every ``sample_every``
+    """Run ``case`` to time.end, sampling the invariants (:mod:`taichi_mps.run.invariants`) every ``sample_every``
     steps and at the end. A run that diverges (SimulationDiverged, NeighbourOverflow) is recorded, not
     raised. Returns status ('stable', 'unstable' or 'diverged'), the message of a divergence, the worst
     figure of each invariant and when each first failed, t reached, steps, wall time (and with ``keep_sim``
@@ -181,7 +181,7 @@ def run_stability_point(case, velocities=None, sample_every: int = 5, keep_sim: 
     import numpy as np
 
     from ..fluid.particles import NeighbourOverflow
-    from ..invariants import Monitor
+    from ..run.invariants import Monitor
     from ..simulation import Simulation, SimulationDiverged
 
     w0 = _time.perf_counter()
@@ -311,7 +311,7 @@ def markdown(rows, wall: float, quick: bool) -> str:
         lines.append("")
         lines += [f"- {r['label']}: {r['message']}" for r in msgs]
         lines.append("")
-    lines.append("Invariants (taichi_mps/invariants.py): no NaN/Inf; nothing outside the tank; cylinder overlap "
+    lines.append("Invariants (taichi_mps/run/invariants.py): no NaN/Inf; nothing outside the tank; cylinder overlap "
                  "<= 2 % of D; |mean n/n0 - 1| <= 3 % (inner fluid); E <= E0 + W + 1 % E0 (W = 0: no gate, no inflow).")
     return "\n".join(lines) + "\n"
 

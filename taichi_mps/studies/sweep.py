@@ -121,7 +121,7 @@ def load_grid(path) -> dict:
     """Read and check GRID.yaml; returns {base, out, set, axes: [(name, [(label, [overrides])])], metrics,
     timeout}."""
     import yaml
-    from taichi_mps.safeyaml import YamlLimitError, read_limited, safe_load
+    from taichi_mps.case.safeyaml import YamlLimitError, read_limited, safe_load
 
     path = Path(path)
     if not path.is_file():
@@ -311,8 +311,8 @@ def run_case(spec: dict) -> dict:
 def measure(run_dir: Path, times) -> dict:
     """Figures of a run folder: configuration, cost and error metrics (see the module docstring)."""
     import numpy as np
-    from taichi_mps.analysis import (figures, floating_figures, front_against_martin_moyce, hydrostatic_figures,
-                                     load_run, settling_figures)
+    from taichi_mps.io.analysis import (figures, floating_figures, front_against_martin_moyce, hydrostatic_figures,
+                                        load_run, settling_figures)
 
     r = load_run(run_dir)
     c, d = r.config, r.diagnostics

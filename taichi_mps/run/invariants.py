@@ -24,7 +24,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .geometry import FLUID
+from ..geometry import FLUID
 
 OVERLAP_LIMIT = 0.02        # of D
 COMPRESSION_LIMIT = 0.03    # |mean n/n0 - 1|

@@ -27,13 +27,13 @@ from pathlib import Path
 
 import numpy as np
 
-from .analysis import LIQUID_LOSS_WARN
-from .config import CaseConfig, ConfigError, dump_case, probe_columns
-from .geometry import FLUID
-from .io import rundir
-from .io.output import (CheckpointError, CsvLog, VtuSeries, atomic_write_bytes, atomic_write_text, load_checkpoint,
+from ..config import CaseConfig, ConfigError, dump_case, probe_columns
+from ..geometry import FLUID
+from ..io import rundir
+from ..io.analysis import LIQUID_LOSS_WARN
+from ..io.output import (CheckpointError, CsvLog, VtuSeries, atomic_write_bytes, atomic_write_text, load_checkpoint,
                         prepare_output_dir, save_checkpoint, write_run_info, write_vtu)
-from .io.progress import Progress
+from ..io.progress import Progress
 from . import interrupt
 
 log = logging.getLogger("taichi_mps")
@@ -117,8 +117,8 @@ class Runner:
             self.lock.acquire()
             self.plan = rundir.plan(self.out, overwrite, meta, restart, case.time.end)
             self.lock.note(self.plan.run_id)
-            from .backend import BackendError
-            from .simulation import Simulation
+            from ..backend import BackendError
+            from ..simulation import Simulation
             try:
                 # an arch this machine lacks or whose driver fails the self-check: bad input, nothing written
                 self.sim = Simulation(case)
@@ -211,8 +211,8 @@ class Runner:
                 break
 
     def _run(self, plan) -> int:
-        from .fluid.particles import NeighbourOverflow
-        from .simulation import SimulationDiverged
+        from ..fluid.particles import NeighbourOverflow
+        from ..simulation import SimulationDiverged
 
         case = self.case
         cleared = rundir.clear_folder(self.out) if plan.mode == "clear" else None
@@ -412,7 +412,7 @@ class Runner:
         return extra
 
     def _make_renderer(self):
-        from .io.render import FrameRenderer, default_vrange
+        from ..io.render import FrameRenderer, default_vrange
 
         case = self.case
         d = case.domain
@@ -505,7 +505,7 @@ class Runner:
 
     def _solid_walls(self, t: float):
         """Tank and gate plates as wall/dummy dots, for frames of a scene without fluid particles."""
-        from .geometry import gate_particles, tank_particles
+        from ..geometry import gate_particles, tank_particles
 
         d = self.case.domain
         if not hasattr(self, "_tank_dots"):
@@ -565,7 +565,7 @@ def _missing_dirs(path: Path) -> list[Path]:
 
 
 def _warn_case(case) -> None:
-    from .limits import case_warnings
+    from ..case.limits import case_warnings
 
     for msg in case_warnings(case):
         log.warning("%s", msg)

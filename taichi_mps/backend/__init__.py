@@ -12,7 +12,7 @@ import numpy as np  # noqa: E402
 _sigint = _signal.getsignal(_signal.SIGINT)   # the handler before Taichi's import replaces it
 import taichi as ti  # noqa: E402
 
-from . import interrupt as _interrupt  # noqa: E402
+from ..run import interrupt as _interrupt  # noqa: E402
 
 _interrupt.restore_after(_sigint)   # Ctrl-C keeps working after Taichi's import
 _interrupt.check()                  # and one that arrived during it is not lost

@@ -108,7 +108,7 @@ def dem_substep(solids, masses) -> tuple[float, float, str]:
 
 def check_dem_step(case, errors: list[str]) -> None:
     """The DEM sub-step against MAX_DEM_SUBSTEPS per time step and, without a liquid, time.dt_min."""
-    from .geometry import expand_cylinders
+    from ..geometry import expand_cylinders
 
     s, t = case.solids, case.time
     disks, _ = expand_cylinders(s)
@@ -213,7 +213,7 @@ def case_warnings(case) -> list[str]:
     if msg:
         out.append(msg)
     if case.solids is not None:
-        from .geometry import expand_cylinders
+        from ..geometry import expand_cylinders
 
         disks, _ = expand_cylinders(case.solids)
         try:   # ValueError: no disk

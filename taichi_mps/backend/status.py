@@ -39,7 +39,7 @@ class StepStatus:
                 if ti.math.isnan(v2):   # atomic_max would skip a NaN
                     v2 = ti.math.inf
                 ti.atomic_max(self.values[BODY_SPEED_SQ], v2)
-                c = self.dem.pos[b]   # the rule of taichi_mps.invariants.bodies_outside (NaN: outside)
+                c = self.dem.pos[b]   # the rule of taichi_mps.run.invariants.bodies_outside (NaN: outside)
                 if not (c[0] >= 0.0 and c[0] <= self.width and c[1] >= 0.0 and c[1] <= self.body_top):
                     ti.atomic_min(self.values[BODY_OUT], ti.cast(b, float))
 

@@ -260,7 +260,7 @@ def front_against_martin_moyce(run: RunData, T_max: float = 3.5, delays=np.arang
     against Martin & Moyce (1952) at T = t sqrt(2 g / a) <= T_max, a = the block's width. Returns
     {"rms_raw", "rms_delay", "delay_T"} (RMS of the relative error, raw and after the start delay dT in
     ``delays`` (T units) that minimises it, as in tests/test_mps.py), or None when not applicable."""
-    from .data import read_martin_moyce
+    from ..data import read_martin_moyce
 
     cfg = run.config
     fluid = cfg.get("fluid") or {}
@@ -295,7 +295,7 @@ def particle_snapshots(run: RunData, t_from: float = 0.0) -> list[tuple[float, d
     """The particle VTU outputs of ``run`` at t >= ``t_from``: [(t, {"pos" (n, 2), "type", "pressure"})]."""
     import meshio
 
-    from .io.output import VtuSeries
+    from .output import VtuSeries
 
     path = run.path / "particles.vtu.series"
     if not path.is_file():

@@ -1,0 +1,6 @@
+"""Reading and judging a case file, around its schema (taichi_mps/config.py: the typed config tree, ``load_case``):
+
+* ``safeyaml``: the file read within limits of size, nesting and aliases, before anything is built from it;
+* ``limits``: what a run of the case would cost on this machine (particles, memory, outputs, the DEM sub-step),
+  checked at validation, with no Taichi and no allocation.
+"""
