@@ -27,7 +27,7 @@ test: venv
 	$(BIN)/python -m pytest -q -n 2 --dist loadfile --durations=15
 
 bench: venv
-	$(BIN)/python tools/bench.py
+	$(BIN)/python -m tools.bench
 
 clean:
 	rm -rf $(VENV) out .pytest_cache

@@ -2,8 +2,7 @@
 the tests (which state the tolerances) and the benchmarks in tools/ (which print tables).
 
 * :func:`surge_front`: the Martin & Moyce (1952) dam-break surge front (``tools/bench_accuracy.py``);
-* :func:`still_tank`, :func:`still_column`: parasitic currents and the hydrostatic pressure of still water
-  (``tools/still_tank.py``);
+* :func:`still_tank`: the parasitic currents of still water (``tools/still_tank.py``);
 * :func:`dam_break_impact`, :func:`compare_impact`: the wall pressure of Buchner (2002)
   (``cases/dam_break_impact.yaml``, ``tools/bench_impact.py``);
 * :func:`coupled_case`: a tank of water with disks coupled by one model, the case the coupled scenarios of the
@@ -19,10 +18,9 @@ from pathlib import Path
 
 import numpy as np
 
-from .io.analysis import free_surface_level
 from .config import case_from_dict
 from .data import read_buchner_p1
-from .geometry import FLUID, WALL
+from .geometry import FLUID
 
 
 def surge_front(a: float, n: int, T_samples, mps: dict | None = None, threads: int = 2, return_sim: bool = False,
@@ -77,58 +75,6 @@ def still_tank(mps: dict | None = None, l0: float = 0.002, size: float = 0.05, t
         & (pos[:, 0] > 3 * l0) & (pos[:, 0] < size - 3 * l0)
     return {"rms_mean": float(np.mean(rms)), "rms_end": rms[-1], "rms_deep": float(np.mean(deep)),
             "steps": sim.steps, "n_max": float(n[inner].max()), "n_mean": float(n[inner].mean())}
-
-
-def still_column(mps: dict | None = None, width: float = 0.1, T: float = 3.0, t_settle: float = 1.0,
-                 backend: dict | None = None) -> dict:
-    """Still column H = 0.1 m, l0 = 5 mm (20 rows), sampled every step over [t_settle, T] (every step: the
-    HS pressure alternates from step to step). Returns the floor row's pressure against rho g (H - y)
-    (``mean``: time mean of the ratio; ``noise``: mean spatial scatter of the ratio along the floor), the
-    mean kinetic energy [J/m], ``step_std``: the time standard deviation of each floor particle's pressure
-    over the steps, averaged over the floor particles, in units of rho g H, and ``row_bias``: the time-mean
-    pressure of the floor fluid row and the two wall rows below it (x inside the tank) against the
-    hydrostatic line rho g (h - y) through the column's own surface h (mean over lattice columns of the
-    top particle's y + l0/2), minus 1; ``ppe_iterations`` (mean over all steps) and ``unconverged_steps``.
-    ``backend``: the case's backend section (precision, threads)."""
-    from .simulation import Simulation
-
-    H, l0 = 0.1, 0.005
-    sim = Simulation(case_from_dict({"backend": dict(backend or {}),
-                                     "domain": {"tank": {"width": width, "height": 0.12}, "particle_spacing": l0},
-                                     "fluid": {"blocks": [{"x": [0.0, width], "y": [0.0, H]}]},
-                                     "mps": dict(mps or {}), "time": {"end": T}}))
-    rho_g = sim.case.fluid.density * math.hypot(*sim.case.gravity)
-    types = sim.ps.type.to_numpy()
-    ratios, noise, kinetic, floor_p = [], [], [], []
-    rows = {"fluid_floor": (FLUID, 0.0, l0), "wall_1": (WALL, -l0, 0.0), "wall_2": (WALL, -2 * l0, -l0)}
-    row_p = {k: [] for k in rows}
-    row_h = {k: [] for k in rows}
-    floor_ids = None
-    its = []
-    while sim.t < T - 1e-12:
-        sim.step(T)
-        its.append(sim.last_ppe[0])
-        if sim.t > t_settle:
-            pos = sim.ps.pos.to_numpy().astype(np.float64)
-            p = sim.ps.pressure.to_numpy().astype(np.float64)
-            bottom = (types == FLUID) & (pos[:, 1] < l0)
-            r = p[bottom] / (rho_g * (H - pos[bottom, 1]))
-            ratios.append(r.mean())
-            noise.append(r.std())
-            kinetic.append(sim.fluid_diagnostics()["kinetic_energy"])
-            if floor_ids is None:
-                floor_ids = np.flatnonzero(bottom)
-            floor_p.append(p[floor_ids] / (rho_g * H))
-            h = free_surface_level(pos[types == FLUID], l0)
-            inside = (pos[:, 0] > 0.0) & (pos[:, 0] < width)
-            for k, (tp, y0, y1) in rows.items():
-                sel = inside & (types == tp) & (pos[:, 1] >= y0) & (pos[:, 1] < y1)
-                row_p[k].append(p[sel].mean())
-                row_h[k].append(rho_g * np.mean(h - pos[sel, 1]))
-    return {"mean": float(np.mean(ratios)), "noise": float(np.mean(noise)), "kinetic": float(np.mean(kinetic)),
-            "step_std": float(np.mean(np.std(np.array(floor_p), axis=0))),
-            "row_bias": {k: float(np.mean(row_p[k]) / np.mean(row_h[k]) - 1.0) for k in rows},
-            "ppe_iterations": float(np.mean(its)), "unconverged_steps": sim.unconverged}
 
 
 # ---------------------------------------------------------------------------------------------

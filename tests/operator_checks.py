@@ -8,9 +8,10 @@
 * ``surface_misflags``: free-surface particles (p = 0) of a running simulation whose neighbourhood is full
   and symmetric.
 
-The wall-row bias against hydrostatic is measured by ``taichi_mps.validation.still_column`` (``row_bias``).
-Used by tests/test_pressure_operators.py and tests/test_stabilisers.py (``lattice_block``), and by
-tools/bench_pressure.py (``dam_break_misflags``).
+The wall-row bias against hydrostatic is measured by ``still_column`` in tests/scenarios.py (``row_bias``).
+Used by tests/test_pressure_operators.py and tests/test_stabilisers.py (``lattice_block``);
+``dam_break_misflags`` gave the figures of docs/methods.md "Pressure operators" (with the since removed
+tools/bench_pressure.py).
 """
 
 import numpy as np

@@ -1,8 +1,8 @@
 """Scenarios only the tests run: each builds a small case, runs it and returns measured quantities; the tests
 state the tolerances.
 
-The scenarios the benchmarks in tools/ share with the tests (the Martin & Moyce surge, the still tank and
-column, the Buchner impact) and :func:`coupled_case`, the case the coupled scenarios here are built on, are in
+The scenarios the benchmarks in tools/ share with the tests (the Martin & Moyce surge, the still tank, the Buchner
+impact) and :func:`coupled_case`, the case the coupled scenarios here are built on, are in
 :mod:`taichi_mps.validation`; the figures of a run's output folder in :mod:`taichi_mps.io.analysis`.
 """
 from __future__ import annotations
@@ -13,13 +13,14 @@ import numpy as np
 
 from helpers import CASES_DIR
 from taichi_mps.config import case_from_dict, load_case
-from taichi_mps.geometry import FLUID
+from taichi_mps.geometry import FLUID, WALL
 from taichi_mps.io.analysis import archimedes_draft, clusters, free_surface_level, wall_counts
 from taichi_mps.simulation import Simulation
 from taichi_mps.validation import coupled_case
 
 __all__ = ["coupled_case", "relax", "water_level", "neutral_cylinder", "floating_cylinder", "settling_cylinder",
-           "momentum_exchange", "contact_in_water", "resting_cylinder", "zhang_groups", "still_column_probes"]
+           "momentum_exchange", "contact_in_water", "resting_cylinder", "zhang_groups", "still_column",
+           "still_column_probes"]
 
 
 def relax(sim, t_hold: float, damping: float = 0.1):
@@ -197,8 +198,58 @@ def zhang_groups(model: str, l0: float = 0.0025, threads: int = 2, times=(0.1, 0
 
 
 # ---------------------------------------------------------------------------------------------
-# Probes in a still column
+# A still column: the floor row's pressure, and probes
 # ---------------------------------------------------------------------------------------------
+def still_column(mps: dict | None = None, width: float = 0.1, T: float = 3.0, t_settle: float = 1.0,
+                 backend: dict | None = None) -> dict:
+    """Still column H = 0.1 m, l0 = 5 mm (20 rows), sampled every step over [t_settle, T] (every step: the
+    HS pressure alternates from step to step). Returns the floor row's pressure against rho g (H - y)
+    (``mean``: time mean of the ratio; ``noise``: mean spatial scatter of the ratio along the floor), the
+    mean kinetic energy [J/m], ``step_std``: the time standard deviation of each floor particle's pressure
+    over the steps, averaged over the floor particles, in units of rho g H, and ``row_bias``: the time-mean
+    pressure of the floor fluid row and the two wall rows below it (x inside the tank) against the
+    hydrostatic line rho g (h - y) through the column's own surface h (mean over lattice columns of the
+    top particle's y + l0/2), minus 1; ``ppe_iterations`` (mean over all steps) and ``unconverged_steps``.
+    ``backend``: the case's backend section (precision, threads)."""
+    H, l0 = 0.1, 0.005
+    sim = Simulation(case_from_dict({"backend": dict(backend or {}),
+                                     "domain": {"tank": {"width": width, "height": 0.12}, "particle_spacing": l0},
+                                     "fluid": {"blocks": [{"x": [0.0, width], "y": [0.0, H]}]},
+                                     "mps": dict(mps or {}), "time": {"end": T}}))
+    rho_g = sim.case.fluid.density * math.hypot(*sim.case.gravity)
+    types = sim.ps.type.to_numpy()
+    ratios, noise, kinetic, floor_p = [], [], [], []
+    rows = {"fluid_floor": (FLUID, 0.0, l0), "wall_1": (WALL, -l0, 0.0), "wall_2": (WALL, -2 * l0, -l0)}
+    row_p = {k: [] for k in rows}
+    row_h = {k: [] for k in rows}
+    floor_ids = None
+    its = []
+    while sim.t < T - 1e-12:
+        sim.step(T)
+        its.append(sim.last_ppe[0])
+        if sim.t > t_settle:
+            pos = sim.ps.pos.to_numpy().astype(np.float64)
+            p = sim.ps.pressure.to_numpy().astype(np.float64)
+            bottom = (types == FLUID) & (pos[:, 1] < l0)
+            r = p[bottom] / (rho_g * (H - pos[bottom, 1]))
+            ratios.append(r.mean())
+            noise.append(r.std())
+            kinetic.append(sim.fluid_diagnostics()["kinetic_energy"])
+            if floor_ids is None:
+                floor_ids = np.flatnonzero(bottom)
+            floor_p.append(p[floor_ids] / (rho_g * H))
+            h = free_surface_level(pos[types == FLUID], l0)
+            inside = (pos[:, 0] > 0.0) & (pos[:, 0] < width)
+            for k, (tp, y0, y1) in rows.items():
+                sel = inside & (types == tp) & (pos[:, 1] >= y0) & (pos[:, 1] < y1)
+                row_p[k].append(p[sel].mean())
+                row_h[k].append(rho_g * np.mean(h - pos[sel, 1]))
+    return {"mean": float(np.mean(ratios)), "noise": float(np.mean(noise)), "kinetic": float(np.mean(kinetic)),
+            "step_std": float(np.mean(np.std(np.array(floor_p), axis=0))),
+            "row_bias": {k: float(np.mean(row_p[k]) / np.mean(row_h[k]) - 1.0) for k in rows},
+            "ppe_iterations": float(np.mean(its)), "unconverged_steps": sim.unconverged}
+
+
 def still_column_probes(mps: dict | None = None, T: float = 2.0, t_settle: float = 1.0, threads: int = 2,
                         width: float = 0.1) -> dict:
     """Still column H = 0.1 m in a tank ``width`` wide (0.1 m: cases/hydrostatic.yaml), l0 = 5 mm, with pressure

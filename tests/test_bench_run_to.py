@@ -2,13 +2,9 @@
 (every step counted once, each window starting where the last ended, the last reaching t_end) and the table's window
 (steps warmup .. warmup + steps) must be the steps the table times, so that the ratio of the two throughputs compares
 the same kind of figure."""
-import sys
-from pathlib import Path
-
 import pytest
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tools"))
-import bench  # noqa: E402
+from tools import bench
 
 
 def test_run_to_windows_tile_the_run():

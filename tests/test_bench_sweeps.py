@@ -2,16 +2,13 @@
 12 x 10 grid plus a diagonal shift) the C kernel's forward sweep s = (D + L)^-1 (p + t), t = (D + L^T)^-1 p, matches
 scipy's triangular solves, to round-off in f64 and to f32's precision with f32 values. Needs a C compiler."""
 import shutil
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
 import scipy.sparse as sp
 from scipy.sparse.linalg import spsolve_triangular
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tools"))
-import bench_sweeps as bs  # noqa: E402
+from tools import bench_sweeps as bs
 
 CC = shutil.which("cc") or shutil.which("gcc")
 

@@ -1,12 +1,8 @@
 """tools/bench_targets.py's verdicts on made-up measurements (no Taichi): the table must say met only where the
 median round meets the target, and fit the cost exponent of ms/step ~ N^k."""
-import sys
-from pathlib import Path
-
 import pytest
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tools"))
-import bench_targets as bt  # noqa: E402
+from tools import bench_targets as bt
 
 
 def run(n, ms, init=0.5, first=1.5):

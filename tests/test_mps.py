@@ -8,13 +8,13 @@ import numpy as np
 import pytest
 import taichi as ti
 
+from scenarios import still_column
 from taichi_mps.backend import init_taichi
 from taichi_mps.config import case_from_dict
 from taichi_mps.data import read_martin_moyce
 from taichi_mps.geometry import FLUID, lattice_constants
 from taichi_mps.io.analysis import rms_rel
-from taichi_mps.validation import still_column, surge_front
-
+from taichi_mps.validation import surge_front
 
 
 @pytest.fixture(autouse=True)

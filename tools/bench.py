@@ -1,21 +1,21 @@
 #!/usr/bin/env python3
 """Benchmarks: fluid dam break (sizes x schemes x PPE solvers) and the DEM.
 
-    python tools/bench.py                      # full table (several minutes on 2 cores)
-    python tools/bench.py --quick              # ~5k and ~9k particles only
-    python tools/bench.py --sizes 9000 --schemes cmps-hs --solvers pcg
-    python tools/bench.py --dem                # DEM part (tools/bench_dem.py)
-    python tools/bench.py --coupled            # Zhang dam break with cylinders: each coupling model and
+    python -m tools.bench                      # full table (several minutes on 2 cores)
+    python -m tools.bench --quick              # ~5k and ~9k particles only
+    python -m tools.bench --sizes 9000 --schemes cmps-hs --solvers pcg
+    python -m tools.bench --dem                # DEM part (tools/bench_dem.py)
+    python -m tools.bench --coupled            # Zhang dam break with cylinders: each coupling model and
                                                # the same water without cylinders, at l0 = 2.5 and 1.25 mm
-    python tools/bench.py --sizes 9000 --schemes cmps-hs --solvers pcg --profile   # + tasks per step by kernel
-    python tools/bench.py --sizes 9000 --schemes cmps-hs --solvers pcg --gpu-paths --profile   # the GPU code
+    python -m tools.bench --sizes 9000 --schemes cmps-hs --solvers pcg --profile   # + tasks per step by kernel
+    python -m tools.bench --sizes 9000 --schemes cmps-hs --solvers pcg --gpu-paths --profile   # the GPU code
                                                # paths on this arch (Simulation gpu_paths, TAICHI_MPS_GPU_PATHS=1)
-    python tools/bench.py --sizes 80000 --solvers pcg amg --schemes cmps-hs        # AMG against MIC(0)-PCG
-    python tools/bench.py --precisions f64 f32 --repeat 2                          # separate processes
-    python tools/bench.py --precision-race --sizes 9000 --repeat 6                 # f64/f32 in one process
-    python tools/bench.py --run-to 1.0 --sizes 9000 --set mps.gradient=standard   # a whole run, by
+    python -m tools.bench --sizes 80000 --solvers pcg amg --schemes cmps-hs        # AMG against MIC(0)-PCG
+    python -m tools.bench --precisions f64 f32 --repeat 2                          # separate processes
+    python -m tools.bench --precision-race --sizes 9000 --repeat 6                 # f64/f32 in one process
+    python -m tools.bench --run-to 1.0 --sizes 9000 --set mps.gradient=standard   # a whole run, by
                                                # windows of simulated time, against the first steps' figure
-    python tools/bench.py --late 0.3 --state-file out/late_9k.npz --sizes 9000 --repeat 3   # steps from one
+    python -m tools.bench --late 0.3 --state-file out/late_9k.npz --sizes 9000 --repeat 3   # steps from one
                                                # saved late state (made once, then shared by every checkout)
 
 Every row also gives kernel launches per step (by kernel in the JSON; Python field reads such as
@@ -58,7 +58,6 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
 os.environ.setdefault("TI_SKIP_VERSION_CHECK", "ON")
 
 
@@ -478,7 +477,8 @@ def write_json(path, obj, announce: bool = True) -> None:
 
 
 def run_config(cfg: dict) -> dict:
-    out = subprocess.run([sys.executable, __file__, "--worker", json.dumps(cfg)], capture_output=True, text=True)
+    out = subprocess.run([sys.executable, "-m", "tools.bench", "--worker", json.dumps(cfg)], capture_output=True,
+                         text=True, cwd=ROOT)
     for line in out.stdout.splitlines()[::-1]:
         if line.startswith("{"):
             return json.loads(line)
@@ -676,8 +676,7 @@ def main():
         write_json(Path(args.json).with_name("bench_coupled.json"), {"rows": rows})
         return
     if args.dem:
-        sys.path.insert(0, str(ROOT / "tools"))
-        import bench_dem
+        from tools import bench_dem
         sys.argv = [sys.argv[0], "--json", str(Path(args.json).with_name("bench_dem.json"))]
         bench_dem.main()
         return

@@ -1,9 +1,9 @@
 #!/usr/bin/env python3
 """Accuracy against cost: the Martin & Moyce dam break at several resolutions and schemes.
 
-    python tools/bench_accuracy.py                       # a/l0 = 10, 20, 40; both schemes (a few minutes)
-    python tools/bench_accuracy.py --n 10 20 40 80 --schemes cmps-hs
-    python tools/bench_accuracy.py --n 20 40 --schemes cmps-hs --mps gradient_background=smoothed
+    python -m tools.bench_accuracy                       # a/l0 = 10, 20, 40; both schemes (a few minutes)
+    python -m tools.bench_accuracy --n 10 20 40 80 --schemes cmps-hs
+    python -m tools.bench_accuracy --n 20 40 --schemes cmps-hs --mps gradient_background=smoothed
 
 Column a x 2a (a = 0.05 m) against the left wall of a 5a x 2.4a tank. For each run: the surge front
 Z = z/a at the experiment's times T = t sqrt(2g/a) <= 3.5, the relative RMS error against
@@ -16,14 +16,12 @@ import argparse
 import itertools
 import json
 import os
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
 os.environ.setdefault("TI_SKIP_VERSION_CHECK", "ON")
 
 

@@ -2,10 +2,10 @@
 """Compile time by kernel: a case built and stepped in a fresh process with an empty Taichi offline cache (what CI
 and a first run see), or with a warm one (``--warm``: the cache of the previous run of this tool).
 
-    python tools/bench_compile.py                                  # cases/dam_break.yaml, 3 steps, optimised build
-    python tools/bench_compile.py --case cases/dam_break_cylinders.yaml --set coupling.model=overlap_mixed
-    python tools/bench_compile.py --fast                           # TAICHI_MPS_FAST_COMPILE=1, as the test suite
-    PYTHONPATH=/path/to/other/checkout python tools/bench_compile.py   # another version of the package
+    python -m tools.bench_compile                                  # cases/dam_break.yaml, 3 steps, optimised build
+    python -m tools.bench_compile --case cases/dam_break_cylinders.yaml --set coupling.model=overlap_mixed
+    python -m tools.bench_compile --fast                           # TAICHI_MPS_FAST_COMPILE=1, as the test suite
+    PYTHONPATH=/path/to/other/checkout python -m tools.bench_compile   # another version of the package
 
 Every kernel call that compiles a new instance (or loads it from the cache) is timed, Taichi's own field copies
 (from_numpy, to_numpy, fill) included; the steps and ``Simulation.state_numpy`` run once. Prints seconds and
@@ -83,7 +83,8 @@ def main():
            "fast": args.fast, "warm": args.warm}
     env = {**os.environ, "PYTHONPATH": os.environ.get("PYTHONPATH", str(ROOT)), "TI_SKIP_VERSION_CHECK": "ON",
            "TI_OFFLINE_CACHE_FILE_PATH": str(cache), "TAICHI_MPS_FAST_COMPILE": "1" if args.fast else "0"}
-    p = subprocess.run([sys.executable, __file__, "--worker", json.dumps(cfg)], capture_output=True, text=True, env=env)
+    p = subprocess.run([sys.executable, "-m", "tools.bench_compile", "--worker", json.dumps(cfg)], capture_output=True,
+                       text=True, cwd=ROOT, env=env)
     if p.returncode != 0:
         sys.exit(f"the run failed:\n{p.stderr[-2000:]}")
     r = json.loads(p.stdout.strip().splitlines()[-1])

@@ -10,7 +10,7 @@ disk-wall contacts with overlap > 0 (mean of the counts before and after the tim
 contacts * sub-steps / time. ns per body-sub-step would stay flat for a purely linear cost (on the
 2-core dev VM it rises ~1.5x from 1,000 to 10,000 bodies as the data leaves the caches).
 
-    .venv/bin/python tools/bench_dem.py [--sizes 100 1000 10000] [--steps 200] [--json out/bench_dem.json]
+    .venv/bin/python -m tools.bench_dem [--sizes 100 1000 10000] [--steps 200] [--json out/bench_dem.json]
 
 ``run(sizes, steps)`` returns the rows as a list of dicts (tools/bench.py calls it).
 """
@@ -19,12 +19,10 @@ import json
 import math
 import os
 import platform
-import sys
 import time
 from pathlib import Path
 
 os.environ.setdefault("TI_SKIP_VERSION_CHECK", "ON")
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import numpy as np  # noqa: E402
 import taichi as ti  # noqa: E402

@@ -30,6 +30,6 @@ then
 fi
 nvidia-smi -L
 cd "$ROOT"
-"$PY" tools/bench.py --sizes "${SIZES[@]}" --schemes cmps-hs --solvers pcg --set backend.arch=cuda \
+"$PY" -m tools.bench --sizes "${SIZES[@]}" --schemes cmps-hs --solvers pcg --set backend.arch=cuda \
     --json out/bench_gpu.json
-"$PY" tools/bench.py --sizes "${SIZES[@]}" --schemes cmps-hs --solvers pcg --json out/bench_gpu_cpu.json
+"$PY" -m tools.bench --sizes "${SIZES[@]}" --schemes cmps-hs --solvers pcg --json out/bench_gpu_cpu.json

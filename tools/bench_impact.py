@@ -1,8 +1,8 @@
 """Dam-break impact on a wall (Buchner 2002): sensor P1 of cases/dam_break_impact.yaml against the experiment.
 
-    python tools/bench_impact.py                                  # H/l0 = 40, 60; cmps-hs and standard
-    python tools/bench_impact.py --n 30 40 --schemes cmps-hs --threads 1 -o out/bench_impact
-    python tools/bench_impact.py --replot out/bench_impact     # table and plot again from the saved records
+    python -m tools.bench_impact                                  # H/l0 = 40, 60; cmps-hs and standard
+    python -m tools.bench_impact --n 30 40 --schemes cmps-hs --threads 1 -o out/bench_impact
+    python -m tools.bench_impact --replot out/bench_impact     # table and plot again from the saved records
 
 Each run is ``taichi_mps.validation.dam_break_impact`` (P1 sampled every step). Prints the table of the figures
 (arrival of the impact: first crossing of P = 0.1 rho g H; the largest difference of the 0.2-T moving
@@ -12,12 +12,9 @@ folder ``impact.json`` (the figures), ``impact_<scheme>_<n>.csv`` (T, P of each 
 """
 import argparse
 import json
-import sys
 from pathlib import Path
 
 import numpy as np
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 
 def main(argv=None):

@@ -1,10 +1,10 @@
 #!/usr/bin/env python3
 """Does the memory order of the liquid particles matter? ("reorder particles into cell order").
 
-    python tools/bench_order.py                         # 20k and 80k, timing + locality (~10 min on 1 core)
-    python tools/bench_order.py --sizes 20000 --rounds 2 --no-locality
-    python tools/bench_order.py --locality-only --zhang-end 0.5
-    python tools/bench_order.py --sizes 5000 --advance 0.5 --no-locality    # timed in a mixed state (at 20k,
+    python -m tools.bench_order                         # 20k and 80k, timing + locality (~10 min on 1 core)
+    python -m tools.bench_order --sizes 20000 --rounds 2 --no-locality
+    python -m tools.bench_order --locality-only --zhang-end 0.5
+    python -m tools.bench_order --sizes 5000 --advance 0.5 --no-locality    # timed in a mixed state (at 20k,
                                                         # l0 = 1.6 mm, the dam break diverges at t ~ 0.05 s)
 
 Timing (one process per size, ``backend.threads: 1``): the dam break of cases/dam_break.yaml at the spacing
@@ -37,7 +37,6 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
 os.environ.setdefault("TI_SKIP_VERSION_CHECK", "ON")
 
 ORDERS = ("generation", "shuffled", "cell", "rows")
@@ -93,7 +92,7 @@ def worker_timing(cfg: dict) -> dict:
     import taichi as ti
     from taichi_mps.config import load_case
     from taichi_mps.simulation import Simulation
-    from bench import spacing_for
+    from tools.bench import spacing_for
 
     sp = spacing_for(cfg["size"])
     case = load_case(ROOT / "cases" / "dam_break.yaml", [f"domain.particle_spacing={sp}", "backend.threads=1",
@@ -196,8 +195,8 @@ def worker_locality(cfg: dict) -> dict:
 
 
 def run(kind: str, cfg: dict) -> dict:
-    r = subprocess.run([sys.executable, __file__, "--worker", kind, json.dumps(cfg)], capture_output=True,
-                       text=True, cwd=ROOT / "tools")
+    r = subprocess.run([sys.executable, "-m", "tools.bench_order", "--worker", kind, json.dumps(cfg)], capture_output=True,
+                       text=True, cwd=ROOT)
     for line in r.stdout.splitlines()[::-1]:
         if line.startswith("{"):
             return json.loads(line)

@@ -2,9 +2,9 @@
 """The two-domain pressure solve alone (taichi_mps/pressure/two_domain.py): one captured dam-break system, solved
 again and again from a zero start on two workers and on one core, interleaved.
 
-    python tools/bench_solve.py --sizes 9000 20000 40000 --repeat 30
-    PYTHONPATH=/path/to/other/checkout python tools/bench_solve.py ...   # the same, another version of the solver
-    python tools/bench_solve.py --sizes 9000 --passes         # + each pass of an iteration alone, ns per row
+    python -m tools.bench_solve --sizes 9000 20000 40000 --repeat 30
+    PYTHONPATH=/path/to/other/checkout python -m tools.bench_solve ...   # the same, another version of the solver
+    python -m tools.bench_solve --sizes 9000 --passes         # + each pass of an iteration alone, ns per row
 
 The dam break of cases/dam_break.yaml at the particle spacing for each total (as tools/bench.py) runs ``--warmup``
 steps with ``mps.pressure_solver.workers: 2``; the system of the last step is then solved ``--repeat`` times by
@@ -27,7 +27,6 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "tools"))
 os.environ.setdefault("TI_SKIP_VERSION_CHECK", "ON")
 
 
@@ -35,7 +34,7 @@ def worker(cfg: dict) -> dict:
     import taichi_mps
     from taichi_mps.config import load_case
     from taichi_mps.simulation import Simulation
-    from bench import spacing_for   # after taichi_mps: bench puts this checkout first on sys.path
+    from tools.bench import spacing_for
 
     overrides = [f"domain.particle_spacing={spacing_for(cfg['size'])}", f"backend.threads={cfg['threads']}",
                  "mps.pressure_solver.workers=2"] + cfg["set"]
@@ -123,8 +122,8 @@ def main():
     for size in args.sizes:
         cfg = {"size": size, "repeat": args.repeat, "warmup": args.warmup, "threads": args.threads, "set": args.set,
                "passes": args.passes, "pass_reps": args.pass_reps}
-        p = subprocess.run([sys.executable, __file__, "--worker", json.dumps(cfg)], capture_output=True, text=True,
-                           env={**os.environ, "PYTHONPATH": os.environ.get("PYTHONPATH", str(ROOT))})
+        p = subprocess.run([sys.executable, "-m", "tools.bench_solve", "--worker", json.dumps(cfg)], capture_output=True,
+                           text=True, cwd=ROOT, env={**os.environ, "PYTHONPATH": os.environ.get("PYTHONPATH", str(ROOT))})
         if p.returncode != 0:
             sys.exit(f"size {size} failed:\n{p.stderr[-2000:]}")
         r = json.loads(p.stdout.strip().splitlines()[-1])

@@ -1,8 +1,8 @@
 #!/usr/bin/env python3
 """What bounds the MIC(0) sweeps, and so what f32 can gain in the pressure solve.
 
-    python tools/bench_sweeps.py                     # 9k particles (~30 s; needs a C compiler, cc)
-    python tools/bench_sweeps.py --sizes 9000 80000
+    python -m tools.bench_sweeps                     # 9k particles (~30 s; needs a C compiler, cc)
+    python -m tools.bench_sweeps --sizes 9000 80000
 
 Captures the PPE of the dam break of cases/dam_break.yaml (the spacing for each total, as tools/bench.py; one
 step after ``--warmup``) in the solver's elimination order, and times, in C (``cc -O3 -march=native``, one core),
@@ -32,11 +32,10 @@ import shutil
 import subprocess
 import sys
 import tempfile
+import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-sys.path.insert(0, str(ROOT / "tools"))
 os.environ.setdefault("TI_SKIP_VERSION_CHECK", "ON")
 
 import numpy as np  # noqa: E402
@@ -99,15 +98,81 @@ VARIANTS = {   # name: (value type, vector type, sum type, backward source, forw
 }
 
 
+def capture(spacing: float, warmup: int, systems: int, scheme: str, threads: int = 1):
+    """Run the dam break and return the PPE systems of ``systems`` consecutive steps after ``warmup``, each as the
+    Taichi solver receives it (rows in the system, A_ii = diag, A_ij = -coeff, warm start = last pressure), with the
+    solver's elimination order (``rank``) and its iterations."""
+    from taichi_mps.config import load_case
+    from taichi_mps.simulation import Simulation
+
+    case = load_case(ROOT / "cases" / "dam_break.yaml",
+                     [f"domain.particle_spacing={spacing}", f"mps.scheme={scheme}", f"backend.threads={threads}"])
+    sim = Simulation(case)
+    for _ in range(warmup):
+        sim.step()
+    out = []
+    solver = sim.solver
+    orig = solver.solve
+    f, ps = sim.fluid, sim.ps
+
+    for _ in range(systems):
+        holder = {}
+
+        def wrapped():
+            nonlocal holder
+            cnt = ps.neighbour_count.to_numpy()
+            nb = ps.neighbours.to_numpy()
+            coeff = f.coeff.to_numpy()
+            ins = f.in_system.to_numpy().astype(bool)
+            n = ps.n
+            rows = np.repeat(np.arange(n), cnt)
+            k = np.concatenate([np.arange(c) for c in cnt])
+            cols = nb[rows, k]
+            vals = -coeff[rows, k]
+            keep = ins[rows] & (vals != 0.0)
+            holder.update({"n": n, "in_system": ins, "diag": f.diag.to_numpy(), "b": f.source.to_numpy(),
+                           "rows": rows[keep], "cols": cols[keep], "vals": vals[keep],
+                           "x0": ps.pressure.to_numpy().copy()})
+            t0 = time.perf_counter()
+            it, res = orig()
+            holder["taichi_solve_s"] = time.perf_counter() - t0
+            holder["rank"] = solver.ordering.order_rank.to_numpy()
+            holder["taichi_iterations"], holder["taichi_residual"] = it, res
+            return it, res
+
+        solver.solve = wrapped
+        sim.step()
+        holder["dt"] = sim.dt
+        holder["rho"] = case.fluid.density
+        out.append(holder)
+    solver.solve = orig
+    return sim, out
+
+
+def reduced(s):
+    """The system on the rows in the system, in the solver's elimination order (for MIC)."""
+    import scipy.sparse as sp
+    ins = s["in_system"]
+    idx = np.nonzero(ins)[0]
+    idx = idx[np.argsort(s["rank"][idx], kind="stable")]
+    pos = -np.ones(s["n"], np.int64)
+    pos[idx] = np.arange(len(idx))
+    m = len(idx)
+    A = sp.csr_matrix((np.concatenate([s["vals"], s["diag"][idx]]),
+                       (np.concatenate([pos[s["rows"]], np.arange(m)]),
+                        np.concatenate([pos[s["cols"]], np.arange(m)]))), shape=(m, m))
+    A.sum_duplicates()
+    return A, s["b"][idx], s["x0"][idx], idx
+
+
 def capture_system(size: int, warmup: int) -> dict:
     """The ordered PPE of one dam-break step after ``warmup`` steps: lower / upper CSR and the diagonal."""
     import scipy.sparse as sp
 
-    import bench
-    import ppe_study
+    from tools.bench import spacing_for
 
-    _, systems = ppe_study.capture(bench.spacing_for(size), warmup, 1, "cmps-hs")
-    A, _, _, _ = ppe_study.reduced(systems[0])
+    _, systems = capture(spacing_for(size), warmup, 1, "cmps-hs")
+    A, _, _, _ = reduced(systems[0])
     A = A.tocsr()
     lower, upper = sp.tril(A, -1).tocsr(), sp.triu(A, 1).tocsr()
     lower.sort_indices()

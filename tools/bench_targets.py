@@ -1,10 +1,10 @@
 #!/usr/bin/env python3
 """The performance targets, each measured and judged by one command.
 
-    python tools/bench_targets.py                  # ~10-15 min on 2 cores: 3 rounds of every measurement
-    python tools/bench_targets.py --rounds 1 --no-300k   # ~3 min: a first look
-    python tools/bench_targets.py --replot out/bench_targets.json   # the table again from a saved run
-    python tools/bench_targets.py --run-to 0.3     # + the 9k dam break run whole to t = 0.3 s in each round
+    python -m tools.bench_targets                  # ~10-15 min on 2 cores: 3 rounds of every measurement
+    python -m tools.bench_targets --rounds 1 --no-300k   # ~3 min: a first look
+    python -m tools.bench_targets --replot out/bench_targets.json   # the table again from a saved run
+    python -m tools.bench_targets --run-to 0.3     # + the 9k dam break run whole to t = 0.3 s in each round
 
 What runs (2 threads, f64, CMPS-HS, PPE to 1e-8, the dam break of cases/dam_break.yaml; each configuration in its
 own process through ``tools/bench.py``'s workers, so the figures are the ones ``tools/bench.py`` prints):
@@ -32,12 +32,11 @@ from __future__ import annotations
 import argparse
 import json
 import statistics
-import sys
 from pathlib import Path
 
+from tools.bench import fit_exponent, fluid_config, precision_config, run_config, write_json
+
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "tools"))
-from bench import fit_exponent, fluid_config, precision_config, run_config, write_json  # noqa: E402
 
 THROUGHPUT = {9000: 800e3, 20000: 700e3, 80000: 500e3}   # particle-steps/s targets, by target size
 EXPONENT_SIZES = (5000, 9000, 20000, 80000, 300000)

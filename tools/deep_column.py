@@ -1,9 +1,9 @@
 #!/usr/bin/env python3
 """The deep-column divergence of CMPS-HS (docs/validation.md "Stability map", "Resolution of a deep column").
 
-    python tools/deep_column.py --l0 0.004 0.0025 0.002 0.0016 --T 0.3                 # default, a few minutes
-    python tools/deep_column.py --l0 0.0016 --T 0.3 --mps gradient_background=smoothed
-    python tools/deep_column.py --plot out/deep_column/default.json out/deep_column/smoothed.json
+    python -m tools.deep_column --l0 0.004 0.0025 0.002 0.0016 --T 0.3                 # default, a few minutes
+    python -m tools.deep_column --l0 0.0016 --T 0.3 --mps gradient_background=smoothed
+    python -m tools.deep_column --plot out/deep_column/default.json out/deep_column/smoothed.json
 
 Runs `cases/dam_break.yaml` (column 0.146 x 0.292 m) at each l0, one thread, the steps landing on the 0.01 s output
 times as `taichi-mps run` does (the divergence time is chaotic: other steps give other times), and records every
@@ -17,14 +17,12 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
 os.environ.setdefault("TI_SKIP_VERSION_CHECK", "ON")
 
 

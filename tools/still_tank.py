@@ -2,7 +2,7 @@
 """Parasitic currents of still water for each stabiliser (docs/stabilisers.md): the 5 x 5 cm still tank at l0 = 2 mm,
 0.3 s of relaxation (velocity x 0.9 per step), then the RMS fluid speed over 0.5 s (``validation.still_tank``).
 
-    python tools/still_tank.py '{}' '{"gradient_background": "smoothed"}' '{"stabilization": {"enabled": true}}'
+    python -m tools.still_tank '{}' '{"gradient_background": "smoothed"}' '{"stabilization": {"enabled": true}}'
 
 Each argument is an ``mps`` section (JSON); one JSON line per run on stdout (speeds in mm/s, wall time, ms/step).
 """
@@ -12,9 +12,7 @@ import json
 import os
 import sys
 import time
-from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 os.environ.setdefault("TI_SKIP_VERSION_CHECK", "ON")
 
 

@@ -1,9 +1,9 @@
 #!/usr/bin/env python3
 """The forces on the Zhang et al. (2009) cylinder pile (cases/dam_break_cylinders.yaml) and its transport.
 
-    python tools/zhang_pile.py still [--set KEY=VALUE ...]        # gate kept shut: forces on the resting pile
-    python tools/zhang_pile.py release [--set KEY=VALUE ...]      # groups, pile pressure and force after release
-    python tools/zhang_pile.py snapshots -0.01 0.01 0.03 --png docs/zhang_pile_pressure.png
+    python -m tools.zhang_pile still [--set KEY=VALUE ...]        # gate kept shut: forces on the resting pile
+    python -m tools.zhang_pile release [--set KEY=VALUE ...]      # groups, pile pressure and force after release
+    python -m tools.zhang_pile snapshots -0.01 0.01 0.03 --png docs/zhang_pile_pressure.png
 
 ``still``: the gate never opens; the pile's vertical fluid force against Archimedes (rho_l g V of the 33 disks),
 the floor and contact load against the submerged weight and the horizontal force against the weight, averaged
@@ -26,7 +26,6 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
 os.environ.setdefault("TI_SKIP_VERSION_CHECK", "ON")
 
 D = 0.01   # cylinder diameter of the case [m]

@@ -8,10 +8,10 @@ from .pcg_parallel import ParallelPCG
 from .pcg_serial import SerialPCG
 
 # Subdomain deflation of MIC(0)-PCG (deflation.py) on blocks of DEFLATION_BLOCK l0 cells a side, from this many
-# particles (tools/ppe_study.py --deflation 4 6 8: same systems, interleaved, to 1e-8, 1 thread): the iterations fall
-# from 29 / 37 / 50 / 71 to 22 / 25 / 28 / 29 at 9k / 20k / 40k / 80k (95 -> 30 at 150k, 130 -> 31 at 300k), but
-# the set-up (~1 ms at 9k) and a few W slots per row in every sweep cost more than that saves below ~25k: 0.93x at
-# 9k, 0.91x at 20k, 1.31x at 40k, 1.74x at 80k, 1.9x at 150k, 2.7x at 300k. Against AMG-PCG (--race, hierarchy
+# particles (docs/performance.md: blocks of 4, 6 and 8 on the same captured systems, interleaved, to 1e-8, 1 thread):
+# the iterations fall from 29 / 37 / 50 / 71 to 22 / 25 / 28 / 29 at 9k / 20k / 40k / 80k (95 -> 30 at 150k, 130 -> 31
+# at 300k), but the set-up (~1 ms at 9k) and a few W slots per row in every sweep cost more than that saves below
+# ~25k: 0.93x at 9k, 0.91x at 20k, 1.31x at 40k, 1.74x at 80k, 1.9x at 150k, 2.7x at 300k. Against AMG-PCG (hierarchy
 # rebuilt every 5 steps) the deflated MIC(0) wins 1.27x at 150k and 1.33x at 300k, so ``auto`` never picks AMG.
 DEFLATION_MIN_PARTICLES = 30_000
 DEFLATION_BLOCK = 6

@@ -6,7 +6,7 @@ per row into the entries before and after the diagonal. CG vectors are in that o
 split rows without index lookups.
 
 MIC(0) runs in Eisenstat's form (``_solve_eisenstat``: two triangular sweeps per iteration and no product with A;
-1.24-1.31x faster per solve at 5k-20k particles, same iterations +1, ``tools/ppe_study.py --forms``). The
+1.24-1.31x faster per solve at 5k-20k particles, same iterations +1, docs/performance.md). The
 textbook form (``eisenstat=False``) and Jacobi (``preconditioner='jacobi'``) run in ``_solve_serial``. The whole
 solve is one kernel: at the sizes we run, a kernel launch with a parallel loop (~100 us) costs more than a full
 matrix-vector product on one core, and the fixed summation order makes the result bit-reproducible. With
