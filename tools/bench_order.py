@@ -195,8 +195,8 @@ def worker_locality(cfg: dict) -> dict:
 
 
 def run(kind: str, cfg: dict) -> dict:
-    r = subprocess.run([sys.executable, "-m", "tools.bench_order", "--worker", kind, json.dumps(cfg)], capture_output=True,
-                       text=True, cwd=ROOT)
+    r = subprocess.run([sys.executable, "-m", "tools.bench_order", "--worker", kind, json.dumps(cfg)],
+                       capture_output=True, text=True, cwd=ROOT)
     for line in r.stdout.splitlines()[::-1]:
         if line.startswith("{"):
             return json.loads(line)

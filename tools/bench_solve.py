@@ -122,8 +122,9 @@ def main():
     for size in args.sizes:
         cfg = {"size": size, "repeat": args.repeat, "warmup": args.warmup, "threads": args.threads, "set": args.set,
                "passes": args.passes, "pass_reps": args.pass_reps}
-        p = subprocess.run([sys.executable, "-m", "tools.bench_solve", "--worker", json.dumps(cfg)], capture_output=True,
-                           text=True, cwd=ROOT, env={**os.environ, "PYTHONPATH": os.environ.get("PYTHONPATH", str(ROOT))})
+        env = {**os.environ, "PYTHONPATH": os.environ.get("PYTHONPATH", str(ROOT))}
+        p = subprocess.run([sys.executable, "-m", "tools.bench_solve", "--worker", json.dumps(cfg)],
+                           capture_output=True, text=True, cwd=ROOT, env=env)
         if p.returncode != 0:
             sys.exit(f"size {size} failed:\n{p.stderr[-2000:]}")
         r = json.loads(p.stdout.strip().splitlines()[-1])

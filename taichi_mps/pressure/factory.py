@@ -68,7 +68,8 @@ def make_pressure_solver(fluid, cfg, arch: str = "cpu", parallel: bool | None = 
     elif method == "direct":
         solver = DirectSolver(fluid, cfg.tolerance)
     elif parallel:
-        solver = ParallelPCG(fluid, cfg.tolerance, cfg.max_iterations, cfg.warm_start, preconditioner=cfg.preconditioner)
+        solver = ParallelPCG(fluid, cfg.tolerance, cfg.max_iterations, cfg.warm_start,
+                             preconditioner=cfg.preconditioner)
     else:
         solver = SerialPCG(fluid, cfg.tolerance, cfg.max_iterations, cfg.warm_start, preconditioner=cfg.preconditioner,
                            mic_tau=cfg.mic_tau, deflation_block=resolve_deflation_block(cfg, fluid.ps.n),

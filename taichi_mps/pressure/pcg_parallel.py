@@ -21,8 +21,8 @@ import taichi as ti
 
 ITERATIONS, DONE = 4, 5   # slots of ParallelPCG.scalars
 # over-relaxation of the multicolour SSOR sweeps: PCG iterations to 1e-8 on the dam break (one captured system
-# after 30 steps, 9003 particles): Jacobi 187, omega = 1.0: 91, 1.2: 82, 1.4: 80, 1.6: 87 (MIC(0) on the serial path: 37);
-# at 3940 particles 113 / 55 / 50 / 49 / 53 (24)
+# after 30 steps, 9003 particles): Jacobi 187, omega = 1.0: 91, 1.2: 82, 1.4: 80, 1.6: 87 (MIC(0) on the serial
+# path: 37); at 3940 particles 113 / 55 / 50 / 49 / 53 (24)
 SGS_OMEGA = 1.4
 
 

@@ -1,16 +1,16 @@
 """MIC(0)-PCG in Eisenstat's form on two CPU cores: two domains and a separator.
 
-The elimination order (``EliminationOrder.two_domains``, ordering.py) lists the rows of domain 0 (order-cell columns left of a
-split column s), then domain 1 (columns from s + w on), then the separator (the w = ceil(search radius / l0)
-columns between): no row of one domain couples to a row of the other, so the MIC(0) factor and both triangular
-sweeps of each domain are independent, and only the separator's rows wait for both. s balances the two domains'
-particles. Both domains are ordered row by row from the floor up, domain 0 x-ascending and domain 1 x-descending, so
-that each sweeps towards the separator (``EliminationOrder.two_domain_key``), the rows in staggered pairs so that no
-two consecutive rows couple (``EliminationOrder.staggered_place``: the same factor). This is MIC(0) of the same matrix in
-another order (one level of nested dissection): 6-10 % more iterations than the one-domain order at 9k-20k
-particles (33 against 31 at 9k, 42 against 38 at 20k; 30 / 34 against 31 / 33 deflated at 80k / 300k), on two cores
-instead of one. With domain 1 x-ascending like domain 0, the separator lay behind domain 1's sweep: 38, 49, 36 and
-47 iterations.
+The elimination order (``EliminationOrder.two_domains``, ordering.py) lists the rows of domain 0 (order-cell
+columns left of a split column s), then domain 1 (columns from s + w on), then the separator (the w = ceil(search
+radius / l0) columns between): no row of one domain couples to a row of the other, so the MIC(0) factor and both
+triangular sweeps of each domain are independent, and only the separator's rows wait for both. s balances the two
+domains' particles. Both domains are ordered row by row from the floor up, domain 0 x-ascending and domain 1
+x-descending, so that each sweeps towards the separator (``EliminationOrder.two_domain_key``), the rows in staggered
+pairs so that no two consecutive rows couple (``EliminationOrder.staggered_place``: the same factor). This is MIC(0)
+of the same matrix in another order (one level of nested dissection): 6-10 % more iterations than the one-domain
+order at 9k-20k particles (33 against 31 at 9k, 42 against 38 at 20k; 30 / 34 against 31 / 33 deflated at 80k /
+300k), on two cores instead of one. With domain 1 x-ascending like domain 0, the separator lay behind domain 1's
+sweep: 38, 49, 36 and 47 iterations.
 
 One kernel runs the whole solve: a parallel loop whose two tasks are the two workers (Taichi's CPU range-for
 gives each task 512 consecutive items, so items 0 and ``WORKER_STRIDE`` land on different tasks). The solve is a
