@@ -8,11 +8,13 @@ import numpy as np
 import pytest
 import taichi as ti
 
+from scenarios import still_column
 from taichi_mps.backend import init_taichi
 from taichi_mps.config import case_from_dict
+from taichi_mps.data import read_martin_moyce
 from taichi_mps.geometry import FLUID, lattice_constants
-from taichi_mps.validation import read_martin_moyce, rms_rel, still_column, surge_front
-
+from taichi_mps.io.analysis import rms_rel
+from taichi_mps.validation import surge_front
 
 
 @pytest.fixture(autouse=True)
@@ -149,13 +151,14 @@ def test_pcg_matches_direct_solver():
 def test_parallel_jacobi_pcg_path_matches_serial_mic():
     """The GPU code path (Jacobi-PCG with parallel kernels, forced here on the CPU) and the CPU path
     (serial MIC(0)-PCG) solve the same PPE: pressures agree to 1e-7 relative at tolerance 1e-10."""
-    from taichi_mps.fluid.ppe import PCGSolver
+    from taichi_mps.pressure.pcg_parallel import ParallelPCG
+    from taichi_mps.pressure.pcg_serial import SerialPCG
     from taichi_mps.simulation import Simulation
 
     p = []
     for serial, pc in ((True, "mic"), (False, "jacobi")):
         sim = Simulation(case_from_dict(small_case()))
-        sim.solver = PCGSolver(sim.fluid, 1e-10, 5000, warm_start=True, serial=serial, preconditioner=pc)
+        sim.solver = (SerialPCG if serial else ParallelPCG)(sim.fluid, 1e-10, 5000, warm_start=True, preconditioner=pc)
         sim.step()
         p.append(sim.ps.pressure.to_numpy())
         assert sim.last_ppe[1] < 1e-9

@@ -1,13 +1,13 @@
-"""Pressure-operator causes and their cures (taichi_mps/operator_checks.py; docs/methods.md "Pressure operators").
+"""Pressure-operator causes and their cures (tests/operator_checks.py; docs/methods.md "Pressure operators").
 
 Each test states the measured figure, the reference value and why its tolerance is what it is.
 """
 import numpy as np
 import pytest
 
+from operator_checks import gradient_error, lattice_block, projection_residual, wall_slide_error
 from taichi_mps.backend import init_taichi
 from taichi_mps.fluid.mps import hs_lattice_factor
-from taichi_mps.operator_checks import gradient_error, lattice_block, projection_residual, wall_slide_error
 
 
 @pytest.fixture(autouse=True)
@@ -102,7 +102,7 @@ def test_deep_dam_break_holds_with_smoothed_background():
     (the default's reached 0.1 at t = 0.01 s and 1 before it blew up)."""
     from taichi_mps.config import load_case
     from taichi_mps.geometry import FLUID
-    from taichi_mps.runner import next_output_time
+    from taichi_mps.run.runner import next_output_time
     from taichi_mps.simulation import Simulation
 
     case = load_case("cases/dam_break.yaml", ["domain.particle_spacing=0.00125", "backend.threads=1", "time.end=0.015",
