@@ -19,6 +19,8 @@ from typing import Any, Literal, Optional, Union
 
 import yaml
 
+from .coupling import DEFAULT_MODEL, MODELS
+
 
 class ConfigError(Exception):
     """Invalid case: ``errors`` holds one ``key.path: problem`` line per error."""
@@ -143,11 +145,12 @@ class MPSConfig:
     wall_pressure: Literal["ppe", "extrapolate"] = "ppe"   # extrapolate: wall rows take p from the fluid with
     #                                 dp/dn = rho g.n (Adami, Hu & Adams 2012, MPS form), a Dirichlet value in the PPE
     gradient_background: Literal["auto", "none", "smoothed"] = "auto"   # auto: smoothed with the CMPS pair sum in a
-    #                                 coupled scene under gravity, none otherwise; smoothed: the CMPS pair sum of p - P, P a Shepard smoothing of p
-    #                                 over 3.1 l0, plus grad P exactly (docs/stabilisers.md, docs/coupling.md)
+    #                                 coupled scene under gravity, none otherwise; smoothed: the CMPS pair sum of
+    #                                 p - P, P a Shepard smoothing of p over 3.1 l0, plus grad P exactly
+    #                                 (docs/stabilisers.md, docs/coupling.md)
     surface_detection: Literal["auto", "density", "count", "asymmetry"] = "auto"   # n* < beta n0 alone, or also a
     #                                 neighbour-count (Lee et al. 2011) or asymmetry (Khayyer, Gotoh & Shao 2009)
-    #                                 test; auto: density (asymmetry proposed for cmps-hs, docs/methods.md)
+    #                                 test; auto: asymmetry for cmps-hs, density for standard (docs/methods.md)
     pressure_solver: PressureSolverConfig = _sub(PressureSolverConfig)
     collision: CollisionConfig = _sub(CollisionConfig)
     shifting: ShiftingConfig = _sub(ShiftingConfig)
@@ -262,7 +265,7 @@ def probe_columns(probes) -> list[str]:
 
 @dataclass(frozen=True)
 class CouplingConfig:
-    model: Literal["two_fluid", "overlap_single", "overlap_mixed"] = "overlap_mixed"
+    model: Literal[MODELS] = DEFAULT_MODEL   # two_fluid | overlap_single | overlap_mixed (coupling/__init__.py)
     overlap_fraction: Literal["exact", "ramp"] = "exact"   # overlap models: circle-cell area or distance ramp
 
 
@@ -813,5 +816,16 @@ def load_case(path: str | Path, overrides: list[str] = ()) -> CaseConfig:
     return case_from_dict(data, overrides)
 
 
-def dump_case(case: CaseConfig) -> str:
-    return yaml.safe_dump(case.to_dict(), sort_keys=False, default_flow_style=None)
+def dump_case(case: CaseConfig, resolved: dict | None = None) -> str:
+    """The case as YAML; ``resolved`` ({dotted key: value}) replaces those keys' 'auto' by what a run chose, and a
+    header comment names them."""
+    data = case.to_dict()
+    head = ""
+    if resolved:
+        for key, value in resolved.items():
+            node, *path, last = [data] + key.split(".")
+            for part in path:
+                node = node[part]
+            node[last] = value
+        head = "# 'auto' resolved by this run: " + ", ".join(f"{k}: {v}" for k, v in resolved.items()) + "\n"
+    return head + yaml.safe_dump(data, sort_keys=False, default_flow_style=None)

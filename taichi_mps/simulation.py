@@ -41,7 +41,7 @@ log = logging.getLogger("taichi_mps")
 MAX_SPEED = 1.0e3   # [m/s] a liquid particle or a body faster than this: the run diverged
 MAX_SPEED_FACTOR = 50.0   # a liquid particle faster than this x the reference speed (free fall from the top) too
 SETTLING_DAMPING = 0.1   # before the release (t < 0) the liquid's velocity loses this share each step: dynamic
-#                          relaxation, the start-up oscillation of the column decays in ~10 steps (validation.relax)
+#                          relaxation, the start-up oscillation of the column decays in ~10 steps (tests/scenarios.py, relax)
 LOST_BURST, LOST_BURST_SHARE = 10, 0.01   # more fluid particles than both lost in one step: the run diverged
 GPU_PATHS_ENV = "TAICHI_MPS_GPU_PATHS"   # "1": run the GPU code paths on any arch (tests, benchmarks)
 
@@ -83,7 +83,7 @@ def build_fluid_particles(case: CaseConfig, solid: np.ndarray | None = None
 class Simulation:
     """Owns the components of one case and the simulated clock.
 
-    ``step()`` advances one time step; ``run()`` in :mod:`taichi_mps.runner` adds output and checkpoints.
+    ``step()`` advances one time step; ``run()`` in :mod:`taichi_mps.run.runner` adds output and checkpoints.
 
     ``gpu_paths``: the GPU code paths (parallel counting sorts for the neighbour and DEM grids, the parallel
     PCG, the parallel DEM sub-step kernel, the per-step checks gathered into one status read). None: on
@@ -266,6 +266,33 @@ class Simulation:
         from .coupling import needs_variable_density
         return self.coupling_model is not None and needs_variable_density(self.coupling_model)
 
+    def resolved_settings(self) -> dict:
+        """Every 'auto' of the case that this scene resolved to one value, as {dotted key: value}: the gradient,
+        source, background and surface test of the liquid and the pressure solver's method, deflation blocks and
+        workers (written into the run's config.resolved.yaml). ``solids.substeps: auto`` stays a rule (the count
+        follows dt) and is not listed."""
+        if self.fluid is None:
+            return {}
+        m, f, out = self.case.mps, self.fluid, {}
+        if m.gradient == "auto":
+            out["mps.gradient"] = "consistent" if f.consistent_gradient else ("cmps" if f.cmps_gradient else "standard")
+        if m.source == "auto":
+            out["mps.source"] = "hs" if f.hs_source else "standard"
+        if m.gradient_background == "auto":
+            out["mps.gradient_background"] = self._gradient_background()
+        if m.surface_detection == "auto":
+            out["mps.surface_detection"] = self._surface_detection()
+        ps_cfg, key = m.pressure_solver, "mps.pressure_solver."
+        if ps_cfg.method == "auto":
+            out[key + "method"] = self.solver.method
+        if self.solver.method == "pcg" and not self.gpu_paths:
+            from .pressure.factory import resolve_deflation_block, resolve_workers
+            if ps_cfg.deflation_block == "auto":
+                out[key + "deflation_block"] = resolve_deflation_block(ps_cfg, self.ps.n)
+            if ps_cfg.workers == "auto":
+                out[key + "workers"] = resolve_workers(ps_cfg, self.ps.n, False, self.case.backend.threads)
+        return out
+
     def describe(self) -> str:
         parts = []
         if self.fluid is not None:
@@ -292,7 +319,7 @@ class Simulation:
         u_ref = sqrt(2 g H) (``time.reference_speed``) is the speed a free surface can reach falling from
         the top of the fluid; without this floor CMPS-HS is unstable once dt exceeds ~0.3 l0 / (1 m/s)
         while the flow is still slow (measured: dam break with l0 = a/40 blows up at dt = 1e-3 s).
-        Explicit viscosity adds dt <= VISCOUS_DT_FACTOR l0^2 / nu (taichi_mps.limits).
+        Explicit viscosity adds dt <= VISCOUS_DT_FACTOR l0^2 / nu (taichi_mps.case.limits).
 
         Landing on ``t_limit`` (the next output time): the remaining time is cut into n = ceil(remaining / dt)
         equal steps, so no step is much shorter than its neighbours. The pressure's 1/dt and 1/dt^2 source

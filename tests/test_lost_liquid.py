@@ -61,7 +61,7 @@ def test_the_splash_past_its_stable_courant_number_stops():
     invariant failed; it now stops there with that message. At the default 0.2 every invariant holds and the run
     ends. (At 0.3 the run ends too, with the liquid's mean n/n0 at 0.961: a volume error, which the map reports
     and the run does not stop for.)"""
-    from taichi_mps.validation import run_stability_point, stability_case
+    from taichi_mps.studies.stability import run_stability_point, stability_case
     r = run_stability_point(stability_case("splash", courant=0.5)[0])
     assert r["status"] == "diverged" and "thrown above the domain's ceiling" in r["message"], r["message"]
     assert 0.1 < r["t"] < 0.3, r["t"]

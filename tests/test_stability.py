@@ -146,11 +146,12 @@ def test_coupled_light_disk_at_fine_resolution_one_step_band():
 
 
 def test_dem_substep_above_its_limit_stops_naming_the_dem_keys():
-    """overlap_mixed, disks touching each other and the left wall at start, k_n = 1e7 with solids.substeps = 1:
-    the sub-step is ~45 times t_coll/40 (the map: through the wall at t = 3.4 ms; measured 3.375 ms with the CMPS
-    gradient and its smoothed background. With t_end = 0.01 s, whose steps land on other output times, the same
-    scene ran to its end: where the blow-up comes is chaotic)."""
-    case, _ = stability_case("dam", model="overlap_mixed", substeps=1, normal_stiffness=1.0e7, t_end=0.03)
+    """overlap_mixed with standard MPS, disks touching each other and the left wall at start, k_n = 1e7 with
+    solids.substeps = 1: the sub-step is ~45 times t_coll/40 (the map: through the wall at t = 3.0 ms). Where the
+    blow-up comes is chaotic: with CMPS-HS the same scene diverged at 3.4 ms until the mixture's body force became
+    the liquid's weight, and since then runs to 0.03 s (the map's row says so)."""
+    case, _ = stability_case("dam", model="overlap_mixed", scheme="standard", substeps=1, normal_stiffness=1.0e7,
+                             t_end=0.03)
     rec = run_stability_point(case)
     assert rec["status"] == "diverged", rec
     msg = rec["message"]

@@ -3,7 +3,7 @@
 One semi-implicit step (``MPSFluid.step``):
   1. ``predict``: u* = u + dt (nu lap(u) + g), r* = r + dt u*, then the optional particle collision;
   2. ``assemble_ppe``: n*, free-surface test n* < beta n0, the source term and the PPE matrix;
-  3. the pressure solve (``ppe.py``);
+  3. the pressure solve (``taichi_mps/pressure/``);
   4. ``correct``: u = u* - (dt / rho) grad(p), r = r* + dt (u - u*).
 
 Choices (documented in docs/methods.md):

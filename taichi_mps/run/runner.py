@@ -2,7 +2,7 @@
 
 Output folder layout::
 
-    config.resolved.yaml   the case after defaults and --set overrides
+    config.resolved.yaml   the case after defaults and --set overrides, every 'auto' resolved
     run_info.json          run id, versions, arch, precision, threads, command line, start time, restarts
     run.log                the log
     diagnostics.csv        one row per output time
@@ -236,7 +236,7 @@ class Runner:
         setup_logging(self.out)
         (self.out / "vtu").mkdir(exist_ok=True)
         (self.out / "checkpoints").mkdir(exist_ok=True)
-        atomic_write_text(self.out / "config.resolved.yaml", dump_case(case))
+        atomic_write_text(self.out / "config.resolved.yaml", dump_case(case, sim.resolved_settings()))
         log.info("case %s -> %s: %s (run %s, %s)", case.name, self.out, sim.describe(), plan.run_id, plan.mode)
         if self.lock.stale_words():
             log.warning("%s", self.lock.stale_words())

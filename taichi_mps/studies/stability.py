@@ -39,9 +39,10 @@ import sys
 import time
 from pathlib import Path
 
+from ..coupling import MODELS
+
 # the folder that holds the taichi_mps package: each point's process imports the same taichi_mps from it
 PKG_ROOT = Path(__file__).resolve().parents[2]
-MODELS = ("two_fluid", "overlap_single", "overlap_mixed")
 SCHEMES = ("cmps-hs", "standard")
 INVARIANTS = ("finite", "in_domain", "overlap", "compression", "energy")
 SHORT = {"finite": "NaN/Inf", "in_domain": "outside", "overlap": "overlap", "compression": "n/n0", "energy": "energy"}
