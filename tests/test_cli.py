@@ -210,8 +210,14 @@ def test_tiny_run_output_folder(tiny_run):
     out = tiny_run["A"]
     case = load_case(tiny_run["case"])
 
-    # config.resolved.yaml is the resolved case; run_info.json records the set-up
-    assert load_case(out / "config.resolved.yaml") == case
+    # config.resolved.yaml is the case with every 'auto' replaced by what the run chose (its first line names
+    # them) and nothing else changed; run_info.json records the set-up
+    text = (out / "config.resolved.yaml").read_text()
+    head = text.splitlines()[0]
+    assert head.startswith("# 'auto' resolved by this run: "), head
+    chosen = [kv.replace(": ", "=", 1) for kv in head.split(": ", 1)[1].split(", ")]
+    assert "mps.gradient=cmps" in chosen and "mps.surface_detection=asymmetry" in chosen, chosen
+    assert load_case(out / "config.resolved.yaml") == load_case(tiny_run["case"], chosen)
     info = json.loads((out / "run_info.json").read_text())
     assert info["config_digest"] == case.digest() and info["threads"] == 2 and info["arch"] == "cpu"
     assert info["fluid_particles"] == 200 and info["restart"] is None

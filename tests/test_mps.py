@@ -221,9 +221,9 @@ def dam_break_fronts():
 
 
 @pytest.mark.xfail(reason="the front is the furthest fluid particle within 2 l0 of the floor, one droplet ahead of "
-                          "the surge, and where it lands depends on the machine's rounding: the same code (360af1c and "
-                          "later) gave 5.3 % -> 1.1 % on the VM the test was written on and 5.6 % -> 3.05 % (ratio "
-                          "0.54) on an AMD EPYC VM, with a/20 3-4 % behind a/40 at T >= 2 there", strict=False)
+                          "the surge, and where it lands depends on the machine's rounding: the same code gave 5.3 % -> "
+                          "1.1 % on the machine the test was written on and 5.6 % -> 3.05 % (ratio 0.54) on another "
+                          "2-core machine, with a/20 3-4 % behind a/40 at T >= 2 there", strict=False)
 def test_dam_break_front_converges_with_resolution(dam_break_fronts):
     """Self-convergence of the surge front Z(T), T <= 3.5: the RMS difference to the a/40 run must at
     least halve from a/10 to a/20 (measured 5.3 % -> 1.1 %), and be below 3 % at a/20."""
