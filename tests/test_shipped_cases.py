@@ -1,7 +1,7 @@
 """Every case shipped in cases/ runs: a few steps of each, through the Python API the command line uses
 (``load_case`` with ``--set`` overrides, then ``Runner``), end with exit code 0 and leave a complete output
 folder (run_info.json, diagnostics.csv to the end time, checkpoints, and the VTU series, cylinders.csv,
-probes.csv and frames where the case asks for them). The physics is checked elsewhere; this catches a
+probes.csv where the case asks for them; frames off, see below). The physics is checked elsewhere; this catches a
 shipped case that no longer loads, sets up or steps."""
 from __future__ import annotations
 
@@ -23,6 +23,8 @@ T_END = 0.002
 # a few steps: to 2 ms (dt_max is 1 ms), one core, every millisecond an output; a settling period
 # (time.start < 0, the Zhang case: -0.3 s) cut to 2 ms before the release
 SHORT = [f"time.end={T_END}", "output.interval=0.001", "backend.threads=1", "output.progress=false"]
+# No frames here: GGUI's software Vulkan segfaulted once in CI, rendering the first case's frame in a test worker
+# that had run other files before (a user's run is its own process); frames are tested in test_frames / test_render.
 
 
 def test_the_shipped_cases_are_all_here():
@@ -34,6 +36,7 @@ def test_the_shipped_cases_are_all_here():
 @pytest.mark.parametrize("path", CASES, ids=lambda p: p.stem)
 def test_shipped_case_runs_a_few_steps(path, tmp_path):
     overrides = list(SHORT)
+    overrides.append("output.frames.enabled=false")
     if load_case(path).time.start < 0.0:
         overrides.append(f"time.start={-T_END}")
     case = load_case(path, overrides)
