@@ -24,7 +24,7 @@ import numpy as np
 
 from .backend import init_from_config
 from .config import CaseConfig
-from .geometry import (DUMMY, FLUID, SOLID, WALL, block_particles, expand_cylinders, gate_particles,
+from .geometry import (DUMMY, FLUID, GHOST, SOLID, WALL, block_particles, expand_cylinders, gate_particles,
                        tank_particles)
 from .run.invariants import bodies_outside
 from .case.limits import VISCOUS_DT_FACTOR
@@ -41,7 +41,8 @@ log = logging.getLogger("taichi_mps")
 MAX_SPEED = 1.0e3   # [m/s] a liquid particle or a body faster than this: the run diverged
 MAX_SPEED_FACTOR = 50.0   # a liquid particle faster than this x the reference speed (free fall from the top) too
 SETTLING_DAMPING = 0.1   # before the release (t < 0) the liquid's velocity loses this share each step: dynamic
-#                          relaxation, the start-up oscillation of the column decays in ~10 steps (tests/scenarios.py, relax)
+#                          relaxation, the start-up oscillation of the column decays in ~10 steps (tests/scenarios.py:
+#                          relax)
 LOST_BURST, LOST_BURST_SHARE = 10, 0.01   # more fluid particles than both lost in one step: the run diverged
 GPU_PATHS_ENV = "TAICHI_MPS_GPU_PATHS"   # "1": run the GPU code paths on any arch (tests, benchmarks)
 
@@ -229,12 +230,13 @@ class Simulation:
 
     def _warn_deep_column(self, l0: float):
         """One warning when the CMPS pair sum runs in a column deeper than DEEP_COLUMN l0 without the
-        background: the dam break diverged that way in some runs from H/l0 = 97 and in every run from 146 (docs/stability.md,
-        "Resolution of a deep column")."""
+        background: the dam break diverged that way in some runs from H/l0 = 97 and in every run from 146
+        (docs/stability.md, "Resolution of a deep column")."""
         if self.fluid.cmps_gradient and not self.fluid.bg_smoothed and self.fluid_top / l0 > DEEP_COLUMN:
             log.warning("deep column: the liquid is %.0f l0 deep with the CMPS gradient; the dam break diverged in "
-                        "some runs from 97 l0 and in every run from 146 l0 (docs/stability.md, \"Resolution of a deep column\"): "
-                        "set mps.gradient_background: smoothed (or mps.gradient: standard)", self.fluid_top / l0)
+                        "some runs from 97 l0 and in every run from 146 l0 (docs/stability.md, \"Resolution of a deep "
+                        "column\"): set mps.gradient_background: smoothed (or mps.gradient: standard)",
+                        self.fluid_top / l0)
 
     def _gradient_background(self) -> str:
         """mps.gradient_background, 'auto' resolved: 'smoothed' in a coupled scene with the CMPS pair sum under
@@ -267,30 +269,29 @@ class Simulation:
         return self.coupling_model is not None and needs_variable_density(self.coupling_model)
 
     def resolved_settings(self) -> dict:
-        """Every 'auto' of the case that this scene resolved to one value, as {dotted key: value}: the gradient,
-        source, background and surface test of the liquid and the pressure solver's method, deflation blocks and
-        workers (written into the run's config.resolved.yaml). ``solids.substeps: auto`` stays a rule (the count
-        follows dt) and is not listed."""
+        """Every 'auto' of the case as the components resolved it, {dotted key: value}: the liquid's gradient,
+        source, background and surface test, and the pressure solver's method, deflation blocks and workers as
+        the solver runs them (written into the run's config.resolved.yaml). ``solids.substeps: auto`` stays a rule
+        (the count follows dt) and is not listed."""
         if self.fluid is None:
             return {}
-        m, f, out = self.case.mps, self.fluid, {}
+        m, f, solver, out = self.case.mps, self.fluid, self.solver, {}
         if m.gradient == "auto":
-            out["mps.gradient"] = "consistent" if f.consistent_gradient else ("cmps" if f.cmps_gradient else "standard")
+            out["mps.gradient"] = f.gradient_kind
         if m.source == "auto":
-            out["mps.source"] = "hs" if f.hs_source else "standard"
+            out["mps.source"] = f.source_kind
         if m.gradient_background == "auto":
-            out["mps.gradient_background"] = self._gradient_background()
+            out["mps.gradient_background"] = "smoothed" if f.bg_smoothed else "none"
         if m.surface_detection == "auto":
             out["mps.surface_detection"] = self._surface_detection()
         ps_cfg, key = m.pressure_solver, "mps.pressure_solver."
         if ps_cfg.method == "auto":
-            out[key + "method"] = self.solver.method
-        if self.solver.method == "pcg" and not self.gpu_paths:
-            from .pressure.factory import resolve_deflation_block, resolve_workers
+            out[key + "method"] = solver.method
+        if hasattr(solver, "workers"):   # the serial PCG (CPU path)
             if ps_cfg.deflation_block == "auto":
-                out[key + "deflation_block"] = resolve_deflation_block(ps_cfg, self.ps.n)
+                out[key + "deflation_block"] = solver.deflation.block if solver.deflate else 0
             if ps_cfg.workers == "auto":
-                out[key + "workers"] = resolve_workers(ps_cfg, self.ps.n, False, self.case.backend.threads)
+                out[key + "workers"] = solver.workers
         return out
 
     def describe(self) -> str:
@@ -504,27 +505,25 @@ class Simulation:
         through the floor, through a side wall more than its thickness below its top, or through the box's
         ceiling (3 x the top: no flow driven by the tank's own weight throws liquid that high) it passed through
         a wall or was shot out by the pressure: the step is too long for the scheme, and the run stops."""
-        from .geometry import GHOST
-        ghost = self.ps.type.to_numpy() == GHOST
-        if not ghost.any():
+        p = self.ps.pos.to_numpy()[self.ps.type.to_numpy() == GHOST]
+        (x0, y0), (x1, y1) = self.ps.box_lo, self.ps.box_hi
+        x, y = p[:, 0], p[:, 1]
+        below_top = self.case.domain.tank.height + y0   # y0 = -(wall and dummy layers + 1) l0
+        floor, ceiling = y < y0, y > y1
+        side = ((x < x0) | (x > x1)) & (y < below_top) & ~floor & ~ceiling
+        bad = np.flatnonzero(floor | ceiling | side)
+        if not len(bad):
             return
-        p = self.ps.pos.to_numpy()[ghost]
-        lo, hi = self.ps.box_lo, self.ps.box_hi
-        below_top = self.case.domain.tank.height + lo[1]   # lo[1] = -(wall and dummy layers + 1) l0
-        what = None
-        for x, y in p:
-            if y < lo[1]:
-                what = f"passed through the floor (it left the tank at x = {x:.4g} m, y = {y:.4g} m)"
-            elif y > hi[1]:
-                what = (f"was thrown above the domain's ceiling, y = {hi[1]:.3g} m (about 3 x the tank's top), "
-                        f"at x = {x:.4g} m: the pressure shot it out")
-            elif (x < lo[0] or x > hi[0]) and y < below_top:
-                side = "left" if x < lo[0] else "right"
-                what = (f"passed through the {side} wall (it left the tank at x = {x:.4g} m, y = {y:.4g} m, below the "
-                        f"wall's top)")
-            if what:
-                raise SimulationDiverged(f"diverged at t = {self.t:.6g} s: a fluid particle {what}; "
-                                         f"{self.limit_hint(dt)}")
+        k = bad[0]
+        if floor[k]:
+            what = f"passed through the floor (it left the tank at x = {x[k]:.4g} m, y = {y[k]:.4g} m)"
+        elif ceiling[k]:
+            what = (f"was thrown above the domain's ceiling, y = {y1:.3g} m (about 3 x the tank's top), "
+                    f"at x = {x[k]:.4g} m: the pressure shot it out")
+        else:
+            what = (f"passed through the {'left' if x[k] < x0 else 'right'} wall (it left the tank at "
+                    f"x = {x[k]:.4g} m, y = {y[k]:.4g} m, below the wall's top)")
+        raise SimulationDiverged(f"diverged at t = {self.t:.6g} s: a fluid particle {what}; {self.limit_hint(dt)}")
 
     def _coupling_hook(self, hook, dt: float, t0: float) -> float:
         """Run one coupling hook, adding its wall time to coupling_wall (and to the 'coupling' phase)."""

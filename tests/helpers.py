@@ -1,5 +1,5 @@
-"""What several test files share: the shipped cases folder, the CLI run as a user runs it, and a base run's
-copies and checkpoints."""
+"""What several test files share: the shipped cases folder, the CLI run as a user runs it, Python code in a fresh
+interpreter, and a base run's copies and checkpoints."""
 import os
 import shutil
 import subprocess
@@ -14,6 +14,12 @@ def cli(*args, cwd, timeout=180) -> subprocess.CompletedProcess:
     """``python -m taichi_mps ARGS`` in ``cwd``, output captured."""
     return subprocess.run([sys.executable, "-m", "taichi_mps", *map(str, args)], cwd=cwd, env=ENV,
                           capture_output=True, text=True, timeout=timeout)
+
+
+def python_code(code: str, *, cwd, timeout=120) -> subprocess.CompletedProcess:
+    """``python -c CODE`` in a fresh interpreter in ``cwd``, output captured."""
+    return subprocess.run([sys.executable, "-c", code], cwd=cwd, env=ENV, capture_output=True, text=True,
+                          timeout=timeout)
 
 
 def copy_run(base, tmp_path, name="out") -> Path:

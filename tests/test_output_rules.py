@@ -24,7 +24,7 @@ import yaml
 
 from taichi_mps.io.output import load_checkpoint, save_checkpoint
 
-from helpers import CASES_DIR, ENV, ckpt_at, cli, copy_run  # noqa: E402,F401
+from helpers import CASES_DIR, ENV, ckpt_at, cli, copy_run, python_code  # noqa: E402,F401
 TINY = {
     "name": "tiny",
     "backend": {"arch": "cpu", "precision": "f64", "threads": 2},
@@ -259,8 +259,7 @@ def test_sigint_survives_taichi_and_a_swallowed_one_is_not_lost(tmp_path):
         "    print('lost')\n"
         "except KeyboardInterrupt:\n"
         "    print('interrupted')\n")
-    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=ENV, cwd=tmp_path,
-                          timeout=60)
+    proc = python_code(code, cwd=tmp_path, timeout=60)
     assert proc.returncode == 0, proc.stderr
     assert proc.stdout.strip().splitlines()[-1] == "interrupted"
 

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 
-from helpers import ENV
+from helpers import ENV, python_code
 
 import taichi_mps
 from taichi_mps import cli
@@ -22,8 +22,7 @@ ROOT = Path(__file__).resolve().parents[1]
 def run_cli(*args, cwd=ROOT, pre: str = "") -> subprocess.CompletedProcess:
     """``taichi-mps ARGS`` in a fresh interpreter; ``pre`` runs first (e.g. to hide a package)."""
     code = f"import sys\n{pre}\nfrom taichi_mps.cli import main\nsys.exit(main({[str(a) for a in args]!r}))\n"
-    return subprocess.run([sys.executable, "-c", code], cwd=cwd, env=ENV, capture_output=True, text=True,
-                          timeout=120)
+    return python_code(code, cwd=cwd)
 
 
 def test_version_is_written_once():
@@ -78,8 +77,7 @@ def test_run_and_report_import_neither_dask_nor_pyarrow():
             "import taichi_mps.studies.sweep, taichi_mps.studies.stability\n"
             "taichi_mps.cli._parser()\n"
             "print(sorted(m for m in sys.modules if m.split('.')[0] in ('dask', 'distributed', 'pyarrow')))\n")
-    proc = subprocess.run([sys.executable, "-c", code], cwd=ROOT, env=ENV, capture_output=True, text=True,
-                          timeout=120)
+    proc = python_code(code, cwd=ROOT)
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert proc.stdout.strip() == "[]"
 

@@ -22,7 +22,8 @@ CASES = sorted(CASES_DIR.glob("*.yaml"))
 T_END = 0.002
 # a few steps: to 2 ms (dt_max is 1 ms), one core, every millisecond an output; a settling period
 # (time.start < 0, the Zhang case: -0.3 s) cut to 2 ms before the release
-SHORT = [f"time.end={T_END}", "output.interval=0.001", "backend.threads=1", "output.progress=false"]
+SHORT = [f"time.end={T_END}", "output.interval=0.001", "backend.threads=1", "output.progress=false",
+         "output.frames.enabled=false"]
 # No frames here: GGUI's software Vulkan segfaulted once in CI, rendering the first case's frame in a test worker
 # that had run other files before (a user's run is its own process); frames are tested in test_frames / test_render.
 
@@ -36,7 +37,6 @@ def test_the_shipped_cases_are_all_here():
 @pytest.mark.parametrize("path", CASES, ids=lambda p: p.stem)
 def test_shipped_case_runs_a_few_steps(path, tmp_path):
     overrides = list(SHORT)
-    overrides.append("output.frames.enabled=false")
     if load_case(path).time.start < 0.0:
         overrides.append(f"time.start={-T_END}")
     case = load_case(path, overrides)
@@ -70,5 +70,4 @@ def test_shipped_case_runs_a_few_steps(path, tmp_path):
         header = lines[0].split(",")   # t, then NAME (NAME_u, NAME_v for a velocity probe) per probe
         assert header[0] == "t" and len(lines) > 1
         assert all(any(h == p.name or h.startswith(p.name + "_") for h in header) for p in case.probes), header
-    if case.output.frames.enabled:
-        assert len(list((out / "frames").glob("frame_*.png"))) == len(t)
+    assert not (out / "frames").exists()   # frames off (see SHORT)

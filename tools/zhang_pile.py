@@ -5,9 +5,10 @@
     python -m tools.zhang_pile release [--set KEY=VALUE ...]      # groups, pile pressure and force after release
     python -m tools.zhang_pile snapshots -0.01 0.01 0.03 --png docs/zhang_pile_pressure.png
 
-``still``: the gate never opens (``--frozen``: the disks held where they start); the pile's vertical fluid force against Archimedes (rho_l g V of the 33 disks),
-with its step-to-step standard deviation, the floor and contact load against the submerged weight, the horizontal
-force against the weight and the largest disk speed, over t in [0.2, 0.3] s (after the case's settling; ``--set time.start=0`` for none).
+``still``: the gate never opens (``--frozen``: the disks held where they start); the pile's vertical fluid force
+against Archimedes (rho_l g V of the 33 disks) with its step-to-step standard deviation, the floor and contact load
+against the submerged weight, the horizontal force against the weight and the largest disk speed, over the last
+0.1 s before ``--T`` (default 0.3 s, after the case's settling; ``--set time.start=0`` for none).
 ``release``: at 0.01 and 0.03 s the mean and least pressure of the liquid within 0.6 D of a disk centre, with
 rho g (0.12 m - y) beside it; the groups (a surface gap wider than D starts one), the left / right wall counts
 and the mean centre x at 0.1, 0.3 and 0.5 s; the liquid lost; the fluid force on the pile averaged over

@@ -119,9 +119,12 @@ class MPSFluid:
         self.nu = float(viscosity)
         self.gravity = ti.Vector(list(map(float, gravity)))
         self.cmps_hs = scheme == "cmps-hs"
-        self.cmps_gradient = (gradient == "cmps") if gradient != "auto" else self.cmps_hs
-        self.consistent_gradient = gradient == "consistent"   # C_i (d/n0) sum (p_j - p_i) r w / r^2
-        self.hs_source = (source == "hs") if source != "auto" else self.cmps_hs
+        # 'auto' resolved here, once: cmps gradient and hs source for cmps-hs, standard otherwise
+        self.gradient_kind = gradient if gradient != "auto" else ("cmps" if self.cmps_hs else "standard")
+        self.source_kind = source if source != "auto" else ("hs" if self.cmps_hs else "standard")
+        self.cmps_gradient = self.gradient_kind == "cmps"
+        self.consistent_gradient = self.gradient_kind == "consistent"   # C_i (d/n0) sum (p_j - p_i) r w / r^2
+        self.hs_source = self.source_kind == "hs"
         self.re_n = radius_gradient * l0
         self.re_lap = radius_laplacian * l0
         self.n0, _ = lattice_constants(radius_gradient, d)

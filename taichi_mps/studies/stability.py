@@ -40,6 +40,7 @@ import time
 from pathlib import Path
 
 from ..coupling import MODELS
+from . import run_with_exit_codes
 
 # the folder that holds the taichi_mps package: each point's process imports the same taichi_mps from it
 PKG_ROOT = Path(__file__).resolve().parents[2]
@@ -409,17 +410,7 @@ exit codes:
 def run(a, out_root: Path | None = None) -> int:
     """``taichi-mps stability`` with the parsed options ``a``; the default output folder is under
     ``out_root``/out (the current folder when None)."""
-    try:
-        return _run(a, out_root)
-    except StabilityArgsError as exc:
-        print(f"stability: {exc}", file=sys.stderr)
-        return 2
-    except OSError as exc:   # the output folder cannot be created or written
-        print(f"stability: cannot write the output: {exc}", file=sys.stderr)
-        return 3
-    except KeyboardInterrupt:
-        print("stability: interrupted", file=sys.stderr)
-        return 130
+    return run_with_exit_codes("stability", lambda: _run(a, out_root), StabilityArgsError, "the output")
 
 
 def _run(a, out_root: Path | None) -> int:

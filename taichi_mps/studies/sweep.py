@@ -51,6 +51,8 @@ import sys
 import time
 from pathlib import Path
 
+from . import first_line, run_with_exit_codes
+
 # the folder that holds the taichi_mps package (the repository in a clone or an editable install): each case's
 # subprocess imports the same taichi_mps from it
 REPO = Path(__file__).resolve().parents[2]
@@ -132,7 +134,7 @@ def load_grid(path) -> dict:
         raise GridError(f"{path}: " + "; ".join(e.replace("<case>: ", "").replace("<case>", "<grid>")
                                                for e in exc.errors)) from None
     except (OSError, UnicodeDecodeError, yaml.YAMLError) as exc:
-        raise GridError(f"{path}: cannot read it as YAML ({_first_line(exc)})") from None
+        raise GridError(f"{path}: cannot read it as YAML ({first_line(exc)})") from None
     if not isinstance(doc, dict):
         raise GridError(f"{path}: expected a mapping with base, axes, ...")
     unknown = set(doc) - {"base", "out", "set", "axes", "metrics", "timeout", "name"}
@@ -198,10 +200,6 @@ def load_grid(path) -> dict:
     check_out(out, f"{path}: out")
     return {"path": path, "base": base, "set": list(common), "axes": axes, "times": times, "compare_time": compare,
             "timeout": timeout, "out": out}
-
-
-def _first_line(exc) -> str:
-    return str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
 
 
 def _number(v, where: str, lo: float, hi: float = math.inf, strict: bool = False) -> float:
@@ -674,17 +672,8 @@ def run(args) -> int:
     if not args.grid:
         print("sweep: give a grid file (GRID.yaml; --list shows the shipped ones)", file=sys.stderr)
         return 2
-    try:
-        return sweep(args.grid, args.output, args.workers, args.scheduler, args.retry_failed)
-    except GridError as exc:
-        print(f"sweep: {exc}", file=sys.stderr)
-        return 2
-    except OSError as exc:   # the sweep folder cannot be created or written
-        print(f"sweep: cannot write the sweep folder: {_first_line(exc)}", file=sys.stderr)
-        return 3
-    except KeyboardInterrupt:
-        print("sweep: interrupted", file=sys.stderr)
-        return 130
+    return run_with_exit_codes("sweep", lambda: sweep(args.grid, args.output, args.workers, args.scheduler,
+                                                      args.retry_failed), GridError, "the sweep folder")
 
 
 def main(argv=None) -> int:
