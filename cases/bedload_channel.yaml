@@ -8,9 +8,10 @@
 #   taichi-mps run cases/bedload_channel.yaml -o out/bedload_channel
 #   taichi-mps bedload out/bedload_channel --from 0.5      # bed level, transport rate, q*, theta, profiles
 # overlap_mixed or overlap_single: two_fluid diverges in this bed in its first steps (its solid particles of
-# touching grains come too close at D/l0 = 4-5.6). The flow does not reach a steady state: without a turbulence
-# closure it keeps accelerating (docs/validation.md: at 3 s the surface runs at 1.1 m/s), and the grains start to
-# move once the liquid near the bed passes about 0.3 m/s (after 2-2.5 s in a 5 cm variant).
+# touching grains come too close at D/l0 = 4-5.6). The flow above the bed has a mixing-length eddy viscosity
+# (fluid.turbulence; docs/methods.md "Turbulence closure"): without it the liquid keeps accelerating and never
+# reaches a steady transport. The transport rate against the Shields number: cases/sweeps/bedload.yaml and
+# docs/validation.md.
 name: bedload_channel
 backend: {arch: cpu, precision: f64, threads: 2}
 domain:
@@ -19,6 +20,7 @@ domain:
   periodic: true
 fluid:
   blocks: [{x: [0.0, 0.2], y: [0.0, 0.06]}]
+  turbulence: {model: mixing_length}   # nu_t = l_m^2 |dU/dy|, l_m = 0.41 x the height of open liquid above the floor
 solids:
   density: 2500.0                  # glass [kg/m^3]
   cylinders: [{file: beds/channel_bed.csv, fixed_below: 0.0025}]   # the 61 grains on the floor: a rough fixed layer

@@ -236,7 +236,8 @@ def _main(argv: list[str] | None = None) -> int:
 def _summary(case) -> str:
     parts = [f"{case.dim}D", f"l0 = {case.domain.particle_spacing:g} m"]
     if case.fluid is not None:
-        parts.append(f"fluid ({case.mps.scheme}, {case.mps.pressure_solver.method})")
+        closure = ", mixing-length closure" if case.fluid.turbulence.model == "mixing_length" else ""
+        parts.append(f"fluid ({case.mps.scheme}, {case.mps.pressure_solver.method}{closure})")
     if case.solids is not None:
         from .geometry import expand_cylinders, fixed_cylinders
         disks, owner = expand_cylinders(case.solids)

@@ -81,10 +81,21 @@ class BlockConfig:
 
 
 @dataclass(frozen=True)
+class TurbulenceConfig:
+    model: Literal["none", "mixing_length"] = "none"   # mixing_length: nu_t = l_m^2 |S|, l_m = kappa times the
+    #                                 height above the floor of open liquid (damped by the grains' solid fraction:
+    #                                 Li & Sawamoto 1995; taichi_mps/fluid/turbulence.py); for a channel flow
+    karman: float = _num(0.41, gt=0.0, le=1.0, doc="von Karman constant kappa of the mixing length")
+    max_solid_fraction: float = _num(0.82, gt=0.0, le=1.0, doc="phi_max: the solid fraction of a dense bed, where "
+                                     "the mixing length stops growing (random packing of disks: 0.82)")
+
+
+@dataclass(frozen=True)
 class FluidConfig:
     blocks: list[BlockConfig]
     density: float = _num(1000.0, gt=0.0, doc="rho_l [kg/m^3]")
     kinematic_viscosity: float = _num(1.0e-6, ge=0.0, doc="nu [m^2/s]")
+    turbulence: TurbulenceConfig = _sub(TurbulenceConfig)   # a closure for the unresolved turbulence (channel flows)
 
 
 @dataclass(frozen=True)
@@ -580,6 +591,9 @@ def _check_case(case: CaseConfig, errors: list[str]):
         errors.append("<case>: nothing to simulate: give a 'fluid' section, a 'solids' section, or both")
     if d.periodic and case.fluid is not None:
         _check_periodic_liquid(case, errors)
+    if case.fluid is not None and case.fluid.turbulence.model != "none" and not d.periodic:
+        errors.append(f"fluid.turbulence.model: {case.fluid.turbulence.model} is a closure of a channel's mean flow "
+                      "(averaged along x) and needs domain.periodic: true")
     m = case.mps
     if m.pressure_solver.method == "amg":
         import importlib.util

@@ -191,8 +191,15 @@ class Simulation:
         self.mps = m = resolve_mps(case.mps, coupled=self.coupling_model is not None, gravity=case.gravity,
                                    num_particles=len(positions), depth=depth, parallel=self.gpu_paths,
                                    threads=threads, periodic=d.periodic)
+        self.turbulence, self._body_diameters = None, None
+        tb = case.fluid.turbulence
+        if tb.model == "mixing_length":
+            from .fluid.turbulence import MixingLength
+            self.turbulence = MixingLength(l0=l0, width=d.tank.width, top=hi[1], karman=tb.karman,
+                                           max_solid_fraction=tb.max_solid_fraction)
         self.fluid = MPSFluid(self.ps, m, density=case.fluid.density, viscosity=case.fluid.kinematic_viscosity,
-                              gravity=case.gravity, variable_density=self._variable_density())
+                              gravity=case.gravity, variable_density=self._variable_density(),
+                              turbulence=self.turbulence)
         self.solver = make_pressure_solver(self.fluid, m.pressure_solver, case.backend.arch, parallel=self.gpu_paths)
         if case.backend.arch != "cpu":
             from .backend import BackendError
@@ -321,6 +328,9 @@ class Simulation:
         if lim == "time.courant":
             return (f"the step dt = {dt:.3g} s is set by the Courant limit dt = time.courant l0 / max(|u|, u_ref): "
                     f"reduce time.courant (now {tc.courant})" + self._courant_causes())
+        if lim == "viscous" and self.turbulence is not None:
+            return (f"the step dt = {dt:.3g} s is set by the viscous limit {VISCOUS_DT_FACTOR} l0^2/(nu + nu_t) with "
+                    f"the eddy viscosity of fluid.turbulence (max nu_t {self.turbulence.max_nu_t[None]:.3g} m^2/s)")
         if lim == "viscous":
             return (f"the step dt = {dt:.3g} s is set by the viscous limit {VISCOUS_DT_FACTOR} l0^2/nu "
                     f"(fluid.kinematic_viscosity = {self.case.fluid.kinematic_viscosity:g} m^2/s): reduce "
@@ -396,6 +406,19 @@ class Simulation:
             if state is not None:
                 self.fluid.set_wall_motion(a, b, *state)
 
+    def _update_eddy_viscosity(self):
+        """The mixing-length closure's profiles from this step's start (taichi_mps/fluid/turbulence.py), and the
+        explicit eddy diffusion's step limit VISCOUS_DT_FACTOR l0^2 / (nu + max nu_t) for the next step."""
+        tb = self.turbulence
+        if self.dem is not None:
+            if self._body_diameters is None:
+                self._body_diameters = 2.0 * self.dem.radius.to_numpy()
+            tb.set_bodies(self.dem.pos.to_numpy()[:, 1], self._body_diameters)
+        liquid = self.ps.type.to_numpy() == FLUID   # read each step: a lost particle leaves the liquid
+        tb.set_flow(self.ps.pos.to_numpy()[liquid, 1], self.ps.vel.to_numpy()[liquid, 0])
+        nu = self.case.fluid.kinematic_viscosity + tb.max_nu_t
+        self.viscous_dt = VISCOUS_DT_FACTOR * self.l0 * self.l0 / nu if nu > 0 else math.inf
+
     def fluid_step(self, dt: float):
         """Steps 1-5 of the module doc. The CPU path checks for a blow-up as it goes; the GPU path
         (``self.status``) leaves the figures on the device for the one read in ``step``."""
@@ -408,6 +431,8 @@ class Simulation:
         ps.build_neighbour_list(check)
         t0 = self._tick("neighbours", t0)
         self._update_gates(self.t, dt)
+        if self.turbulence is not None:
+            self._update_eddy_viscosity()
         fluid.predict(dt)
         t0 = self._tick("explicit", t0)
         ps.build_neighbour_list(check)

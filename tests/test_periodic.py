@@ -56,13 +56,11 @@ def test_an_inviscid_layer_slides_freely_through_the_boundary():
     assert 0.5 * gx * sim.t ** 2 > 4 * 0.02
 
 
-def film_profile(l0: float, T: float = 0.25, window: float = 0.05):
-    """Steady film flow down the slope: the layer's x velocity averaged over the last ``window`` s of ``T``, by
-    lattice row; returns (rows' mean velocity, the analytic half-Poiseuille profile at the rows' heights,
-    u(y) = g sin(beta) / nu (h y - y^2 / 2), with h the layer's depth (top particle + l0/2))."""
-    nu = 1.0e-3
-    sim = simulation(film_case(l0, nu))
+def mean_row_velocity(sim, T: float, window: float):
+    """The layer's x velocity averaged over the last ``window`` s of ``T``, by lattice row: (rows' mean velocity,
+    the rows' heights, the layer's depth h = top particle + l0/2)."""
     fluid = sim.ps.type.to_numpy() == FLUID
+    l0 = sim.l0
     acc = []
     while sim.t < T - 1e-9:
         sim.step(T)
@@ -73,7 +71,16 @@ def film_profile(l0: float, T: float = 0.25, window: float = 0.05):
     h = y.max() + 0.5 * l0
     rows = np.arange(int(round(h / l0)))
     measured = np.array([u[(y >= k * l0) & (y < (k + 1) * l0)].mean() for k in rows])
-    yc = (rows + 0.5) * l0
+    return measured, (rows + 0.5) * l0, h
+
+
+def film_profile(l0: float, T: float = 0.25, window: float = 0.05):
+    """Steady film flow down the slope: the rows' mean velocity over the last ``window`` s of ``T``, and the
+    analytic half-Poiseuille profile at the rows' heights, u(y) = g sin(beta) / nu (h y - y^2 / 2), with h the
+    layer's depth (top particle + l0/2)."""
+    nu = 1.0e-3
+    sim = simulation(film_case(l0, nu))
+    measured, yc, h = mean_row_velocity(sim, T, window)
     gx = sim.case.gravity[0]
     return measured, gx / nu * (h * yc - 0.5 * yc ** 2)
 
@@ -95,6 +102,65 @@ def test_a_viscous_film_down_a_slope_converges_to_the_half_poiseuille_profile():
     assert errors[1] < errors[0] / 1.6, errors
     assert errors[1] < 0.08, errors
     assert 0.0 < surface[1] < surface[0], surface
+
+
+def mixing_length_channel_profile(nu: float, gx: float, h: float, kappa: float = 0.41, n: int = 20001):
+    """Steady open-channel flow of the mixing-length model over a bare floor (l_m = kappa y): the stress
+    balance (nu + l_m^2 |du/dy|) du/dy = g sin(beta) (h - y) solved for du/dy and integrated from u(0) = 0 by the
+    trapezoidal rule on n points (converged to 1e-6 relative). Returns (y, u)."""
+    y = np.linspace(0.0, h, n)
+    tau = gx * (h - y)
+    lm2 = (kappa * y) ** 2
+    with np.errstate(divide="ignore", invalid="ignore"):
+        du = np.where(lm2 > 0.0, (np.sqrt(nu * nu + 4.0 * lm2 * tau) - nu) / (2.0 * lm2), tau / nu)
+    return y, np.concatenate([[0.0], np.cumsum(0.5 * (du[1:] + du[:-1]) * np.diff(y))])
+
+
+def turbulent_channel_profile(l0: float, T: float = 0.8, window: float = 0.1):
+    """A layer 1 cm deep (nu = 2e-4 m^2/s) on the slope sin(beta) = 0.2 with ``fluid.turbulence: mixing_length``:
+    the rows' mean velocity over the last ``window`` s of ``T``, the model's profile at the rows' heights, and the
+    laminar half-Poiseuille surface speed."""
+    nu = 2.0e-4
+    case = film_case(l0, nu)
+    case["fluid"]["turbulence"] = {"model": "mixing_length"}
+    sim = simulation(case)
+    measured, yc, h = mean_row_velocity(sim, T, window)
+    gx = sim.case.gravity[0]
+    y, u = mixing_length_channel_profile(nu, gx, h)
+    return measured, np.interp(yc, y, u), gx * h * h / (2.0 * nu)
+
+
+@pytest.mark.slow
+def test_the_mixing_length_closure_converges_to_its_channel_profile():
+    """The closure of fluid.turbulence (nu_t = l_m^2 |dU/dy|, l_m = kappa y over a bare floor) in a layer 1 cm deep
+    of nu = 2e-4 m^2/s on the slope sin(beta) = 0.2, periodic along the slope: from rest (time constant
+    4 h^2 / (pi^2 (nu + nu_t)) ~ 0.14 s; averaged over [0.7, 0.8] s) it reaches the steady profile of the
+    mixing-length model, the stress balance (nu + l_m^2 |du/dy|) du/dy = g sin(beta) (h - y) integrated from the
+    floor: surface speed 0.374 m/s, against 0.491 m/s for the laminar layer (the eddy viscosity carries about a
+    third of the stress at mid-depth). The error is first order in l0, as in the laminar film (the no-slip plane
+    half a spacing inside the wall). Measured: RMS error 14.2 % / 6.9 % of the surface speed at h / l0 = 10 / 20,
+    surface speed +14 % / +6.5 %. Checks: the error shrinks by at least 1.6x on halving l0 and is below 8 % at
+    h / l0 = 20, the surface error shrinks, and the surface runs below 0.85 of the laminar layer's."""
+    errors, surface = [], []
+    for l0 in (0.001, 0.0005):
+        u, ua, laminar = turbulent_channel_profile(l0)
+        errors.append(float(np.sqrt(np.mean((u - ua) ** 2)) / ua.max()))
+        surface.append(float(u[-1] / ua[-1] - 1.0))
+    assert errors[1] < errors[0] / 1.6, errors
+    assert errors[1] < 0.08, errors
+    assert abs(surface[1]) < abs(surface[0]), surface
+    assert u[-1] < 0.85 * laminar, (u[-1], laminar)
+
+
+def test_the_turbulence_closure_needs_a_periodic_channel():
+    """The mixing length closes a channel's mean flow, averaged along x: a walled tank is refused, naming the key."""
+    case = film_case(0.001, 1.0e-6)
+    case["domain"]["periodic"] = False
+    case["fluid"]["turbulence"] = {"model": "mixing_length"}
+    with pytest.raises(ConfigError) as exc:
+        case_from_dict(case)
+    assert any(m.startswith("fluid.turbulence.model: mixing_length") and "domain.periodic: true" in m
+               for m in exc.value.errors), exc.value.errors
 
 
 @pytest.mark.parametrize("change, expected", [

@@ -105,10 +105,11 @@ def flat_surface_asymmetry(radius: float, d: int = 2) -> float:
 @ti.data_oriented
 class MPSFluid:
     def __init__(self, ps: ParticleSystem, mps, *, density: float, viscosity: float, gravity,
-                 variable_density: bool = False):
+                 variable_density: bool = False, turbulence=None):
         """``mps``: the case's mps section with every 'auto' resolved (``taichi_mps.case.resolve.resolve_mps``);
         ``density`` rho_l [kg/m^3], ``viscosity`` nu [m^2/s], ``gravity`` [m/s^2]; ``variable_density``: per-particle
-        rho_i (two_fluid, overlap_mixed)."""
+        rho_i (two_fluid, overlap_mixed); ``turbulence``: a ``MixingLength`` closure (taichi_mps/fluid/turbulence.py)
+        or None (nothing of it compiled)."""
         from ..case.resolve import unresolved
         if unresolved(mps):
             raise ValueError(f"MPSFluid takes a resolved mps section (taichi_mps.case.resolve.resolve_mps): "
@@ -188,6 +189,8 @@ class MPSFluid:
         if self.stabilization:
             self.ds_distance = stabilization.distance * l0
             self.ds_strength = stabilization.strength * self.grad_coeff
+        self.turbulence = turbulence
+        self.turbulent = turbulence is not None
         self.variable_density = bool(variable_density)
         if self.variable_density:
             self.density = ti.field(float, n)     # rho_i [kg/m^3]; set by the coupling model
@@ -493,15 +496,38 @@ class MPSFluid:
     # ------------------------------------------------------------------------------------------
     # The step
     # ------------------------------------------------------------------------------------------
+    @ti.func
+    def turbulent_diffusion(self, i):
+        """Eq. (3) with the pair eddy viscosity: (2d/(lambda n0)) sum_j nu_t,ij (u_j - u_i) w_ij, nu_t,ij the mean
+        of nu_t(y_i) and nu_t(y_j) (a wall neighbour: nu_t(y_i)) [m/s^2]."""
+        acc = self.ps.vel[i] * 0.0
+        nu_i = self.turbulence.eddy_viscosity_at(self.ps.pos[i][1])
+        for k in range(self.ps.neighbour_count[i]):
+            j = self.ps.neighbours[i, k]
+            if self.in_pressure_field(j):
+                nu_j = nu_i
+                if self.moves_freely(j):
+                    nu_j = self.turbulence.eddy_viscosity_at(self.ps.pos[j][1])
+                w = weight(self.ps.pair_vector(i, j).norm(), self.re_lap)
+                acc += (0.5 * (nu_i + nu_j) * w) * (self.ps.vel[j] - self.ps.vel[i])
+        return self.lap_coeff * acc
+
     @ti.kernel
     def predict(self, dt: float):
-        """Explicit part: u* = u + dt (nu lap(u) + g), r* = r + dt u* (walls move with their own velocity)."""
+        """Explicit part: u* = u + dt (nu lap(u) + g), r* = r + dt u* (walls move with their own velocity); with the
+        turbulence closure its eddy diffusion is added (taichi_mps/fluid/turbulence.py)."""
         for i in range(self.ps.n):
             if self.moves_freely(i):
                 nu = self.nu
                 if ti.static(self.variable_density):
                     nu = self.nu * self.rho / self.density[i]   # mu_l / rho_i
-                self.vel_star[i] = self.ps.vel[i] + dt * (nu * self.laplacian(i, self.ps.vel) + self.gravity)
+                acc = nu * self.laplacian(i, self.ps.vel) + self.gravity
+                if ti.static(self.turbulent):
+                    scale = 1.0
+                    if ti.static(self.variable_density):
+                        scale = self.rho / self.density[i]
+                    acc += scale * self.turbulent_diffusion(i)
+                self.vel_star[i] = self.ps.vel[i] + dt * acc
             else:
                 self.vel_star[i] = self.ps.vel[i]
         for i in range(self.ps.n):

@@ -1,0 +1,116 @@
+"""The bed-load transport curve of a set of channel runs: q* against the Shields number theta, beside the laws of
+Meyer-Peter & Mueller (1948) and Wong & Parker (2006).
+
+    python -m tools.transport_curve RUN [RUN ...] --from 1.4 [-o docs/transport_curve.png] [--json]
+
+Each RUN is the output folder of a periodic channel run with grains and liquid (cases/bedload_channel.yaml or a
+variant; the sweep cases/sweeps/bedload.yaml makes them). Per run, over the outputs from --from: theta from the
+momentum balance of a steady uniform flow (tau_b = rho g S (h_s - y_b)), q* from the grains' velocities, both as
+`taichi-mps bedload` measures them (taichi_mps/io/bedload.py), and q* over the two halves of the window (a flow
+still spinning up shows a rising q*). Prints a table (or JSON) and draws the figure.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from taichi_mps.io.bedload import (BedloadError, einstein_number, liquid_surface_levels, load_bed_run, measure, mpm_transport, time_average,
+                                   wong_parker_transport)
+
+THRESHOLD_BAND = (0.03, 0.06)   # theta_c of the cited band for the grain Reynolds numbers of these beds
+
+
+def checkpoint_surface_level(run) -> float:
+    """h_s [m] from the liquid particles of the run's last checkpoint (the mean over lattice columns of the top
+    particle + l0/2). In a periodic channel the liquid's volume sets h_s: it moves by the liquid's compression
+    only (the particles fill the grains' area in the overlap models)."""
+    from taichi_mps.io.analysis import free_surface_level
+    ckpt = sorted((run.path / "checkpoints").glob("checkpoint_step*.npz"))
+    if not ckpt:
+        raise BedloadError(f"{run.path}: no particle output and no checkpoint: no free-surface height")
+    with np.load(ckpt[-1]) as d:
+        liquid = np.asarray(d["fluid/type"]) == 0
+        pos = np.asarray(d["fluid/pos"])[liquid, :2]
+    return float(free_surface_level(pos, float(run.config["domain"]["particle_spacing"])))
+
+
+def run_figures(run_dir: Path, t_from: float) -> dict:
+    """theta, q* and their halves for one run folder."""
+    run = load_bed_run(run_dir)
+    surface, source = None, "particle output"
+    if liquid_surface_levels(run) is None:   # a run without particle output: its last checkpoint's liquid
+        surface, source = checkpoint_surface_level(run), "last checkpoint"
+    m = measure(run, t_from=t_from, surface=surface)
+    if "theta" not in m or "q_star" not in m:
+        raise BedloadError(f"{run_dir}: no Shields number (a run with liquid on a slope is needed)")
+    t = m["t"]
+    t_end = float(t[-1])
+    t_mid = 0.5 * (t_from + t_end)
+    first = time_average(t[t <= t_mid + 1e-12], m["q_star"][t <= t_mid + 1e-12], t_from)
+    second = time_average(t, m["q_star"], t_mid)
+    theta = float(m["mean"]["theta"])
+    return {"run": str(run_dir), "surface_from": source, "slope": float(run.gravity[0] / run.g), "t_from": t_from, "t_end": t_end,
+            "theta": theta, "q_star": float(m["mean"]["q_star"]), "q_star_first_half": float(first),
+            "q_star_second_half": float(second),
+            "q_star_section": float(einstein_number(m["mean"]["q_section"], run.rho_s, run.rho_l, run.g, run.diameter)),
+            "bed_level": float(m["mean"]["bed_level"]), "surface_level": float(m["mean"]["surface_level"]),
+            "mpm": float(mpm_transport(theta)), "wong_parker": float(wong_parker_transport(theta))}
+
+
+def plot(rows: list[dict], path: Path) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, ax = plt.subplots(figsize=(6.4, 4.6))
+    theta = np.linspace(0.0, max(0.35, 1.2 * max(r["theta"] for r in rows)), 400)
+    ax.axvspan(*THRESHOLD_BAND, color="0.9", label=r"threshold band $\theta_c$ 0.03-0.06")
+    ax.plot(theta, mpm_transport(theta), "k-", label="Meyer-Peter & Mueller: 8 (θ - 0.047)^1.5")
+    ax.plot(theta, wong_parker_transport(theta), "k--", label="Wong & Parker: 3.97 (θ - 0.0495)^1.5")
+    ax.plot([r["theta"] for r in rows], [r["q_star"] for r in rows], "o", color="tab:red", ms=7,
+            label="taichi-mps (grain velocities)")
+    for r in rows:
+        ax.vlines(r["theta"], min(r["q_star_first_half"], r["q_star_second_half"]),
+                  max(r["q_star_first_half"], r["q_star_second_half"]), color="tab:red", lw=1)
+    ax.set_xlabel("Shields number θ = τ_b / ((ρ_s - ρ) g D)")
+    ax.set_ylabel("Einstein number q* = q_s / sqrt((s - 1) g D³)")
+    ax.set_xlim(0.0, theta[-1])
+    ax.set_ylim(0.0, max(1.15 * max(r["q_star"] for r in rows), float(wong_parker_transport(theta[-1]))))
+    ax.legend(fontsize=8, loc="upper left")
+    ax.set_title("Bed load in the periodic channel (2D, mixing-length closure)", fontsize=10)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("runs", nargs="+", type=Path)
+    ap.add_argument("--from", dest="t_from", type=float, required=True, help="start of the time averages [s]")
+    ap.add_argument("-o", "--output", type=Path, default=None, help="figure (PNG)")
+    ap.add_argument("--json", action="store_true")
+    a = ap.parse_args(argv)
+    try:
+        rows = sorted((run_figures(r, a.t_from) for r in a.runs), key=lambda r: r["theta"])
+    except BedloadError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    if a.json:
+        print(json.dumps(rows, indent=1))
+    else:
+        print("| slope | theta | q* | q* first / second half | q* through the section | MPM | Wong & Parker |")
+        print("| --- | --- | --- | --- | --- | --- | --- |")
+        for r in rows:
+            print(f"| {r['slope']:.3f} | {r['theta']:.3f} | {r['q_star']:.4f} | {r['q_star_first_half']:.4f} / "
+                  f"{r['q_star_second_half']:.4f} | {r['q_star_section']:.4f} | {r['mpm']:.4f} | {r['wong_parker']:.4f} |")
+    if a.output:
+        plot(rows, a.output)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
