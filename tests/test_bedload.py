@@ -326,3 +326,32 @@ def test_bedload_of_a_tiny_dem_run(tmp_path):
     assert m["mean"]["flux_density"].sum() * m["dz"] == pytest.approx(m["mean"]["q_velocity"], rel=1e-12)
     assert np.all((series["bed_level"] > 0.0483) & (series["bed_level"] < 0.0533))
     assert (run / "bedload" / "bedload_profiles.csv").is_file() and (run / "bedload" / "bedload.png").is_file()
+
+
+def test_transport_curve_takes_the_liquids_acceleration_off_the_bed_shear(tmp_path):
+    """tools/transport_curve.py on the sheared lattice under a liquid to h_s = 0.1 m (read from the last checkpoint:
+    the run has no particle output), gravity tilted by 0.02 rad, and a liquid momentum rising at 0.05 kg/s per m
+    (diagnostics.csv): theta = (rho g S (h_s - y_b) - 0.05 / W) / ((rho_s - rho) g D) with y_b = 6 D, and q* of the
+    rows' known transport q = (pi/4) GAMMA 18 D^2, exact but for the bisection of y_b (1e-9)."""
+    from tools.transport_curve import run_figures
+
+    x, y, d = lattice(20, 6)
+    W, beta, g = 20 * D, 0.02, 9.81
+    u = GAMMA * y
+    frames = [(float(t), np.mod(x + 0.37 * D + u * t, W), y, d, u) for t in np.arange(0.0, 1.0 + 1e-9, 0.02)]
+    folder = write_run(tmp_path / "run", frames, W, height=0.15, periodic=True, fluid=True,
+                       gravity=(g * math.sin(beta), -g * math.cos(beta)), interval=0.02)
+    px, py = np.meshgrid((np.arange(200) + 0.5) * 0.001, (np.arange(100) + 0.5) * 0.001, indexing="ij")
+    (folder / "checkpoints").mkdir()
+    np.savez(folder / "checkpoints" / "checkpoint_step000000050.npz",
+             **{"fluid/pos": np.column_stack([px.ravel(), py.ravel()]), "fluid/type": np.zeros(px.size, np.int32)})
+    t = np.arange(0.0, 1.0 + 1e-9, 0.02)
+    (folder / "diagnostics.csv").write_text("t,momentum_x\n" + "".join(f"{float(a)!r},{0.05 * float(a)!r}\n" for a in t))
+    r = run_figures(folder, 0.5)
+    assert r["surface_from"] == "last checkpoint"
+    tau = 1000.0 * g * math.sin(beta) * (0.1 - 6 * D)
+    assert r["theta"] == pytest.approx(tau / (1500.0 * g * D), rel=1e-9)
+    assert r["theta_unsteady"] == pytest.approx((tau - 0.05 / W) / (1500.0 * g * D), rel=1e-9)
+    assert r["acceleration_share"] == pytest.approx(0.05 / W / tau, rel=1e-9)
+    q = math.pi / 4 * GAMMA * 18 * D * D
+    assert r["q_star"] == pytest.approx(q / math.sqrt(1.5 * g * D ** 3), rel=1e-9)

@@ -3,7 +3,11 @@
 particles in a periodic channel) against the same liquid without grains, per coupling model, and the DEM alone
 by the number of bodies (tools/bench_dem.py, to 20,000).
 
-    python -m tools.bench_bed [--models overlap_mixed ...] [--steps 30] [--warmup 20] [--dem-sizes 1000 ... 20000]
+    python -m tools.bench_bed [--models overlap_mixed ...] [--steps 30] [--warmup 20] [--tiles 2]
+                              [--dem-sizes 1000 ... 20000]
+
+``--tiles 2`` repeats the channel along x: 2,000 grains under 61,440 liquid particles; ``--no-closure`` runs the
+liquid without its mixing-length closure (its cost is the difference).
 
 Each configuration runs in its own process: ``--warmup`` steps from the start (the damped settling) compile and
 warm up, then ``--steps`` steps are timed (ms per step, split into the liquid, the coupling and the DEM by
@@ -17,12 +21,27 @@ import json
 import os
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
 os.environ.setdefault("TI_SKIP_VERSION_CHECK", "ON")
 ROOT = Path(__file__).resolve().parents[1]
 CASE = ROOT / "cases" / "bedload_channel.yaml"
+
+
+def tile_channel(data: dict, tiles: int, tmp: str) -> None:
+    """The case ``data`` widened ``tiles`` times along x, its bed file repeated (written under ``tmp``)."""
+    import numpy as np
+    W = float(data["domain"]["tank"]["width"])
+    data["domain"]["tank"]["width"] = tiles * W
+    data["fluid"]["blocks"][0]["x"] = [0.0, tiles * W]
+    entry = data["solids"]["cylinders"][0]
+    bed = np.loadtxt(CASE.parent / entry["file"], delimiter=",", skiprows=1)
+    tiled = np.concatenate([bed + np.array([k * W, 0.0, 0.0]) for k in range(tiles)])
+    path = Path(tmp) / f"bed_x{tiles}.csv"
+    np.savetxt(path, tiled, delimiter=",", header="x,y,diameter", comments="")
+    entry["file"] = str(path)
 
 
 def worker(cfg: dict) -> dict:
@@ -35,6 +54,11 @@ def worker(cfg: dict) -> dict:
 
     data = yaml.safe_load(CASE.read_text())
     data["backend"]["threads"] = cfg["threads"]
+    if not cfg.get("closure", True):
+        data["fluid"].pop("turbulence", None)
+    tiles = cfg.get("tiles", 1)
+    if tiles > 1:   # the channel repeated along x: tiles x the grains and the liquid
+        tile_channel(data, tiles, cfg["tmp"])
     if cfg["model"] == "none":
         data.pop("solids")
         data.pop("coupling")
@@ -57,6 +81,8 @@ def main(argv=None) -> None:
     ap.add_argument("--steps", type=int, default=30)
     ap.add_argument("--warmup", type=int, default=20)
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--tiles", type=int, default=1, help="repeat the channel (its grains and liquid) along x")
+    ap.add_argument("--no-closure", action="store_true", help="the liquid without its mixing-length closure")
     ap.add_argument("--dem-sizes", nargs="*", type=int, default=[1000, 2000, 5000, 10000, 20000])
     ap.add_argument("--dem-steps", type=int, default=100)
     ap.add_argument("--json", help="write the rows here")
@@ -66,8 +92,10 @@ def main(argv=None) -> None:
         print(json.dumps(worker(json.loads(args.worker))))
         return
     rows = []
+    tmp = tempfile.mkdtemp(prefix="bench_bed_")
     for model in ["none"] + list(args.models):
-        cfg = {"model": model, "steps": args.steps, "warmup": args.warmup, "threads": args.threads}
+        cfg = {"model": model, "steps": args.steps, "warmup": args.warmup, "threads": args.threads,
+               "tiles": args.tiles, "tmp": tmp, "closure": not args.no_closure}
         out = subprocess.run([sys.executable, "-m", "tools.bench_bed", "--worker", json.dumps(cfg)], cwd=ROOT,
                              capture_output=True, text=True, check=True)
         rows.append(json.loads(out.stdout.strip().splitlines()[-1]))

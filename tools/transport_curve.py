@@ -1,13 +1,15 @@
 """The bed-load transport curve of a set of channel runs: q* against the Shields number theta, beside the laws of
 Meyer-Peter & Mueller (1948) and Wong & Parker (2006).
 
-    python -m tools.transport_curve RUN [RUN ...] --from 1.4 [-o docs/transport_curve.png] [--json]
+    python -m tools.transport_curve RUN [RUN ...] (--from T | --last W) [-o docs/transport_curve.png] [--json]
 
 Each RUN is the output folder of a periodic channel run with grains and liquid (cases/bedload_channel.yaml or a
 variant; the sweep cases/sweeps/bedload.yaml makes them). Per run, over the outputs from --from: theta from the
 momentum balance of a steady uniform flow (tau_b = rho g S (h_s - y_b)), q* from the grains' velocities, both as
-`taichi-mps bedload` measures them (taichi_mps/io/bedload.py), and q* over the two halves of the window (a flow
-still spinning up shows a rising q*). Prints a table (or JSON) and draws the figure.
+`taichi-mps bedload` measures them (taichi_mps/io/bedload.py); theta again with the share of the driving that still
+goes into the liquid's acceleration taken off (from diagnostics.csv's momentum); and q* over the two halves of
+the window (a flow still spinning up shows a rising q*). ``--last W`` averages each run over its own last W
+seconds. Prints a table (or JSON) and draws the figure (theta with the acceleration taken off).
 """
 from __future__ import annotations
 
@@ -18,7 +20,8 @@ from pathlib import Path
 
 import numpy as np
 
-from taichi_mps.io.bedload import (BedloadError, einstein_number, liquid_surface_levels, load_bed_run, measure, mpm_transport, time_average,
+from taichi_mps.io.bedload import (BedloadError, einstein_number, liquid_surface_levels, load_bed_run, measure,
+                                   shields_number, mpm_transport, time_average,
                                    wong_parker_transport)
 
 THRESHOLD_BAND = (0.03, 0.06)   # theta_c of the cited band for the grain Reynolds numbers of these beds
@@ -38,6 +41,28 @@ def checkpoint_surface_level(run) -> float:
     return float(free_surface_level(pos, float(run.config["domain"]["particle_spacing"])))
 
 
+def liquid_acceleration_stress(run, t_from: float, t_end: float) -> float:
+    """(dM_x/dt) / W [Pa]: the rate of change of the liquid's x momentum per unit bed area, from a straight-line fit
+    of diagnostics.csv's momentum_x (sum of rho_l l0^2 u over the liquid particles) over [t_from, t_end]; NaN
+    without diagnostics. In a channel still spinning up this part of the driving rho g S (h_s - y_b) goes into
+    the liquid's acceleration, not into the bed: tau_b = rho g S (h_s - y_b) - (dM_x/dt) / W."""
+    from taichi_mps.io.analysis import read_csv_columns
+    path = run.path / "diagnostics.csv"
+    if not path.is_file():
+        return float("nan")
+    cols = read_csv_columns(path)
+    t, m = np.asarray(cols["t"], dtype=float), np.asarray(cols["momentum_x"], dtype=float)
+    sel = (t >= t_from - 1e-9) & (t <= t_end + 1e-9)
+    if np.count_nonzero(sel) < 3:
+        return float("nan")
+    return float(np.polyfit(t[sel], m[sel], 1)[0] / run.width)
+
+
+def last_output_time(run_dir: Path) -> float:
+    """The last output time of the run's grains [s]."""
+    return float(load_bed_run(run_dir).times[-1])
+
+
 def run_figures(run_dir: Path, t_from: float) -> dict:
     """theta, q* and their halves for one run folder."""
     run = load_bed_run(run_dir)
@@ -53,12 +78,16 @@ def run_figures(run_dir: Path, t_from: float) -> dict:
     first = time_average(t[t <= t_mid + 1e-12], m["q_star"][t <= t_mid + 1e-12], t_from)
     second = time_average(t, m["q_star"], t_mid)
     theta = float(m["mean"]["theta"])
+    tau_acc = liquid_acceleration_stress(run, t_from, t_end)
+    tau_b = float(m["mean"]["bed_shear_stress"]) - tau_acc
+    theta_unsteady = float(shields_number(tau_b, run.rho_s, run.rho_l, run.g, run.diameter))
     return {"run": str(run_dir), "surface_from": source, "slope": float(run.gravity[0] / run.g), "t_from": t_from, "t_end": t_end,
-            "theta": theta, "q_star": float(m["mean"]["q_star"]), "q_star_first_half": float(first),
+            "theta": theta, "theta_unsteady": theta_unsteady, "acceleration_share": tau_acc / float(
+                m["mean"]["bed_shear_stress"]), "q_star": float(m["mean"]["q_star"]), "q_star_first_half": float(first),
             "q_star_second_half": float(second),
             "q_star_section": float(einstein_number(m["mean"]["q_section"], run.rho_s, run.rho_l, run.g, run.diameter)),
             "bed_level": float(m["mean"]["bed_level"]), "surface_level": float(m["mean"]["surface_level"]),
-            "mpm": float(mpm_transport(theta)), "wong_parker": float(wong_parker_transport(theta))}
+            "mpm": float(mpm_transport(theta_unsteady)), "wong_parker": float(wong_parker_transport(theta_unsteady))}
 
 
 def plot(rows: list[dict], path: Path) -> None:
@@ -66,14 +95,14 @@ def plot(rows: list[dict], path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     fig, ax = plt.subplots(figsize=(6.4, 4.6))
-    theta = np.linspace(0.0, max(0.35, 1.2 * max(r["theta"] for r in rows)), 400)
+    theta = np.linspace(0.0, max(0.35, 1.15 * max(r["theta_unsteady"] for r in rows)), 400)
     ax.axvspan(*THRESHOLD_BAND, color="0.9", label=r"threshold band $\theta_c$ 0.03-0.06")
     ax.plot(theta, mpm_transport(theta), "k-", label="Meyer-Peter & Mueller: 8 (θ - 0.047)^1.5")
     ax.plot(theta, wong_parker_transport(theta), "k--", label="Wong & Parker: 3.97 (θ - 0.0495)^1.5")
-    ax.plot([r["theta"] for r in rows], [r["q_star"] for r in rows], "o", color="tab:red", ms=7,
+    ax.plot([r["theta_unsteady"] for r in rows], [r["q_star"] for r in rows], "o", color="tab:red", ms=7,
             label="taichi-mps (grain velocities)")
     for r in rows:
-        ax.vlines(r["theta"], min(r["q_star_first_half"], r["q_star_second_half"]),
+        ax.vlines(r["theta_unsteady"], min(r["q_star_first_half"], r["q_star_second_half"]),
                   max(r["q_star_first_half"], r["q_star_second_half"]), color="tab:red", lw=1)
     ax.set_xlabel("Shields number θ = τ_b / ((ρ_s - ρ) g D)")
     ax.set_ylabel("Einstein number q* = q_s / sqrt((s - 1) g D³)")
@@ -90,23 +119,28 @@ def plot(rows: list[dict], path: Path) -> None:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("runs", nargs="+", type=Path)
-    ap.add_argument("--from", dest="t_from", type=float, required=True, help="start of the time averages [s]")
+    when = ap.add_mutually_exclusive_group(required=True)
+    when.add_argument("--from", dest="t_from", type=float, help="start of the time averages [s]")
+    when.add_argument("--last", type=float, help="average over the last LAST seconds of each run [s]")
     ap.add_argument("-o", "--output", type=Path, default=None, help="figure (PNG)")
     ap.add_argument("--json", action="store_true")
     a = ap.parse_args(argv)
     try:
-        rows = sorted((run_figures(r, a.t_from) for r in a.runs), key=lambda r: r["theta"])
+        rows = sorted((run_figures(r, a.t_from if a.last is None else last_output_time(r) - a.last)
+                       for r in a.runs), key=lambda r: r["theta"])
     except BedloadError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     if a.json:
         print(json.dumps(rows, indent=1))
     else:
-        print("| slope | theta | q* | q* first / second half | q* through the section | MPM | Wong & Parker |")
-        print("| --- | --- | --- | --- | --- | --- | --- |")
+        print("| slope | theta (steady balance) | share in the liquid's acceleration | theta (with it) | q* | "
+              "q* first / second half | q* through the section | MPM / Wong & Parker at theta (with it) |")
+        print("| --- | --- | --- | --- | --- | --- | --- | --- |")
         for r in rows:
-            print(f"| {r['slope']:.3f} | {r['theta']:.3f} | {r['q_star']:.4f} | {r['q_star_first_half']:.4f} / "
-                  f"{r['q_star_second_half']:.4f} | {r['q_star_section']:.4f} | {r['mpm']:.4f} | {r['wong_parker']:.4f} |")
+            print(f"| {r['slope']:.3f} | {r['theta']:.3f} | {r['acceleration_share']:.2f} | {r['theta_unsteady']:.3f} | "
+                  f"{r['q_star']:.4f} | {r['q_star_first_half']:.4f} / {r['q_star_second_half']:.4f} | "
+                  f"{r['q_star_section']:.4f} | {r['mpm']:.4f} / {r['wong_parker']:.4f} |")
     if a.output:
         plot(rows, a.output)
     return 0

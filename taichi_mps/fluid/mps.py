@@ -23,6 +23,9 @@ Choices (documented in docs/methods.md):
     (a second test for n* < beta n0; 'asymmetry' is the cmps-hs default), ``gradient_background='smoothed'``
     (the CMPS pair sum of p - P with P a tapered Shepard smoothing of p, plus the gradient of P; README "Resolution
     of a deep column").
+  * ``turbulence`` (a ``MixingLength``, compiled only when given): the prediction adds the eddy diffusion
+    (2d/(lambda n0)) sum_j nu_t,ij (u_j - u_i) w_ij of the channel's mean-flow eddy viscosity
+    (taichi_mps/fluid/turbulence.py).
   * Negative pressure is clipped to 0 in the gradient (not in the stored solution).
   * Dummy particles count in n only; wall particles take part in the PPE and in the free-surface test.
   * Particle roles (not types) decide what a particle does: ``moves_freely`` (fluid, and the solid
