@@ -9,16 +9,17 @@ the quasi-2D flume experiment of Frey 2014):
 
     nu_t(y) = l_m(y)^2 |dU/dy|,     l_m(y) = kappa * int_floor^y (phi_max - phi(z)) / phi_max dz,
 
-U(y) the liquid's velocity along the channel averaged over x in slabs one particle spacing thick, phi(z) the
-cylinders' solid fraction averaged the same way (exact slab areas), kappa the von Karman constant and phi_max the
-solid fraction of a dense random bed (of disks: 0.82; a poured bed here holds 0.79-0.81). Over a bare floor
-l_m = kappa y. The mean flow's gradient, not each particle's: the particles' own velocity noise (mm/s over one
+U(y) the liquid's velocity along the channel averaged over x at edges one particle spacing apart (cloud-in-cell
+weights; U = 0 at the floor), phi(z) the cylinders' solid fraction in slabs one spacing thick (exact slab areas),
+kappa the von Karman constant and phi_max the solid fraction of a dense random bed (of disks: 0.82; a poured bed
+here holds 0.79-0.81). Over a bare floor l_m = kappa y. The mean flow's gradient, not each particle's: the particles' own velocity noise (mm/s over one
 spacing) would add a spurious nu_t that grows as l0 shrinks. The viscous term of the prediction becomes
 
     (2d / (lambda n0)) sum_j (nu + nu_t,ij) (u_j - u_i) w_ij,   nu_t,ij = (nu_t(y_i) + nu_t(y_j)) / 2
 
 (eq. 3 with a pair viscosity; a wall neighbour takes nu_t(y_i)): equal and opposite between liquid particles, so
-the liquid's momentum is conserved. Both profiles are rebuilt every step on the host (numpy, a few hundred slabs).
+the liquid's momentum is conserved. Both profiles are rebuilt every step on the host (numpy, a few hundred slabs;
+2.3-2.5 ms per step at 30,720 particles and 1,000 grains, docs/performance.md).
 """
 from __future__ import annotations
 
