@@ -82,9 +82,9 @@ class BlockConfig:
 
 @dataclass(frozen=True)
 class TurbulenceConfig:
-    model: Literal["none", "mixing_length"] = "none"   # mixing_length: nu_t = l_m^2 |S|, l_m = kappa times the
-    #                                 height above the floor of open liquid (damped by the grains' solid fraction:
-    #                                 Li & Sawamoto 1995; taichi_mps/fluid/turbulence.py); for a channel flow
+    model: Literal["none", "mixing_length"] = "none"   # mixing_length: nu_t = l_m^2 |dU/dy| of the channel's mean
+    #                                 flow, l_m = kappa times the height above the floor of open liquid (damped by the
+    #                                 grains' solid fraction: Li & Sawamoto 1995; taichi_mps/fluid/turbulence.py)
     karman: float = _num(0.41, gt=0.0, le=1.0, doc="von Karman constant kappa of the mixing length")
     max_solid_fraction: float = _num(0.82, gt=0.0, le=1.0, doc="phi_max: the solid fraction of a dense bed, where "
                                      "the mixing length stops growing (random packing of disks: 0.82)")

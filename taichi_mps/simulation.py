@@ -191,12 +191,13 @@ class Simulation:
         self.mps = m = resolve_mps(case.mps, coupled=self.coupling_model is not None, gravity=case.gravity,
                                    num_particles=len(positions), depth=depth, parallel=self.gpu_paths,
                                    threads=threads, periodic=d.periodic)
-        self.turbulence, self._body_diameters = None, None
+        self.turbulence = None
         tb = case.fluid.turbulence
         if tb.model == "mixing_length":
             from .fluid.turbulence import MixingLength
             self.turbulence = MixingLength(l0=l0, width=d.tank.width, top=hi[1], karman=tb.karman,
-                                           max_solid_fraction=tb.max_solid_fraction)
+                                           max_solid_fraction=tb.max_solid_fraction,
+                                           diameters=None if self.dem is None else 2.0 * self.dem.radius.to_numpy())
         self.fluid = MPSFluid(self.ps, m, density=case.fluid.density, viscosity=case.fluid.kinematic_viscosity,
                               gravity=case.gravity, variable_density=self._variable_density(),
                               turbulence=self.turbulence)
@@ -330,7 +331,7 @@ class Simulation:
                     f"reduce time.courant (now {tc.courant})" + self._courant_causes())
         if lim == "viscous" and self.turbulence is not None:
             return (f"the step dt = {dt:.3g} s is set by the viscous limit {VISCOUS_DT_FACTOR} l0^2/(nu + nu_t) with "
-                    f"the eddy viscosity of fluid.turbulence (max nu_t {self.turbulence.max_nu_t[None]:.3g} m^2/s)")
+                    f"the eddy viscosity of fluid.turbulence (max nu_t {self.turbulence.max_nu_t:.3g} m^2/s)")
         if lim == "viscous":
             return (f"the step dt = {dt:.3g} s is set by the viscous limit {VISCOUS_DT_FACTOR} l0^2/nu "
                     f"(fluid.kinematic_viscosity = {self.case.fluid.kinematic_viscosity:g} m^2/s): reduce "
@@ -411,9 +412,7 @@ class Simulation:
         explicit eddy diffusion's step limit VISCOUS_DT_FACTOR l0^2 / (nu + max nu_t) for the next step."""
         tb = self.turbulence
         if self.dem is not None:
-            if self._body_diameters is None:
-                self._body_diameters = 2.0 * self.dem.radius.to_numpy()
-            tb.set_bodies(self.dem.pos.to_numpy()[:, 1], self._body_diameters)
+            tb.set_bodies(self.dem.pos.to_numpy()[:, 1])
         liquid = self.ps.type.to_numpy() == FLUID   # read each step: a lost particle leaves the liquid
         tb.set_flow(self.ps.pos.to_numpy()[liquid, 1], self.ps.vel.to_numpy()[liquid, 0])
         nu = self.case.fluid.kinematic_viscosity + tb.max_nu_t

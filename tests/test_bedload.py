@@ -333,6 +333,7 @@ def test_transport_curve_takes_the_liquids_acceleration_off_the_bed_shear(tmp_pa
     the run has no particle output), gravity tilted by 0.02 rad, and a liquid momentum rising at 0.05 kg/s per m
     (diagnostics.csv): theta = (rho g S (h_s - y_b) - 0.05 / W) / ((rho_s - rho) g D) with y_b = 6 D, and q* of the
     rows' known transport q = (pi/4) GAMMA 18 D^2, exact but for the bisection of y_b (1e-9)."""
+    from taichi_mps.io.output import save_checkpoint
     from tools.transport_curve import run_figures
 
     x, y, d = lattice(20, 6)
@@ -343,8 +344,8 @@ def test_transport_curve_takes_the_liquids_acceleration_off_the_bed_shear(tmp_pa
                        gravity=(g * math.sin(beta), -g * math.cos(beta)), interval=0.02)
     px, py = np.meshgrid((np.arange(200) + 0.5) * 0.001, (np.arange(100) + 0.5) * 0.001, indexing="ij")
     (folder / "checkpoints").mkdir()
-    np.savez(folder / "checkpoints" / "checkpoint_step000000050.npz",
-             **{"fluid/pos": np.column_stack([px.ravel(), py.ravel()]), "fluid/type": np.zeros(px.size, np.int32)})
+    save_checkpoint(folder / "checkpoints" / "checkpoint_step000000050.npz",
+                    {"fluid/pos": np.column_stack([px.ravel(), py.ravel()]), "fluid/type": np.zeros(px.size, np.int32)})
     t = np.arange(0.0, 1.0 + 1e-9, 0.02)
     (folder / "diagnostics.csv").write_text("t,momentum_x\n" + "".join(f"{float(a)!r},{0.05 * float(a)!r}\n" for a in t))
     r = run_figures(folder, 0.5)

@@ -10,6 +10,14 @@ import argparse
 import sys
 
 
+def write_bed_file(path, disks) -> None:
+    """Disks (n, 3) [x, y, radius] as a bed file: x, y, diameter [m] at full precision."""
+    with open(path, "w") as f:
+        f.write("x,y,diameter\n")
+        for x, y, r in disks:
+            f.write(f"{float(x)!r},{float(y)!r},{float(2.0 * r)!r}\n")
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("cylinders", help="a run's cylinders.csv (or any bed file)")
@@ -22,10 +30,7 @@ def main(argv=None) -> int:
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    with open(args.out, "w") as f:
-        f.write("x,y,diameter\n")
-        for x, y, r in disks:
-            f.write(f"{float(x)!r},{float(y)!r},{float(2.0 * r)!r}\n")
+    write_bed_file(args.out, disks)
     print(f"{args.out}: {len(disks)} grains")
     return 0
 

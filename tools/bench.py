@@ -219,15 +219,8 @@ def worker(cfg: dict) -> dict:
         prof._count_statistics()
         profile = {name: {"tasks_per_step": r.counter / n, "ms_per_step": r.total_time / n}
                    for name, r in sorted(prof._statistical_results.items(), key=lambda kv: -kv[1].total_time)}
-    sim.timing = True
-    for k in sim.phase_time:
-        sim.phase_time[k] = 0.0
-    t1 = time.perf_counter()
-    for _ in range(n):
-        sim.step()
-    ti.sync()
-    wall_sync = time.perf_counter() - t1
-    phases = phases_per_step(sim, {}, n)
+    wall_sync, phases, _ = timed_steps(sim, 0, n)   # the same steps again with the phase split on
+    phases.pop("dem", None)
     phases["other"] = wall_sync / n * 1e3 - sum(phases.values())
     # output cost: one VTU of all particles (written once per output time, not per step)
     from taichi_mps.io.output import write_vtu

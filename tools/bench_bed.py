@@ -33,14 +33,16 @@ CASE = ROOT / "cases" / "bedload_channel.yaml"
 def tile_channel(data: dict, tiles: int, tmp: str) -> None:
     """The case ``data`` widened ``tiles`` times along x, its bed file repeated (written under ``tmp``)."""
     import numpy as np
+
+    from taichi_mps.geometry import read_bed_file
+    from tools.bed_file import write_bed_file
     W = float(data["domain"]["tank"]["width"])
     data["domain"]["tank"]["width"] = tiles * W
     data["fluid"]["blocks"][0]["x"] = [0.0, tiles * W]
     entry = data["solids"]["cylinders"][0]
-    bed = np.loadtxt(CASE.parent / entry["file"], delimiter=",", skiprows=1)
-    tiled = np.concatenate([bed + np.array([k * W, 0.0, 0.0]) for k in range(tiles)])
+    bed = read_bed_file(CASE.parent / entry["file"])
     path = Path(tmp) / f"bed_x{tiles}.csv"
-    np.savetxt(path, tiled, delimiter=",", header="x,y,diameter", comments="")
+    write_bed_file(path, np.concatenate([bed + np.array([k * W, 0.0, 0.0]) for k in range(tiles)]))
     entry["file"] = str(path)
 
 

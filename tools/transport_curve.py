@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from taichi_mps.io.bedload import (BedloadError, einstein_number, liquid_surface_levels, load_bed_run, measure,
+from taichi_mps.io.bedload import (BedloadError, einstein_number, load_bed_run, measure,
                                    shields_number, mpm_transport, time_average,
                                    wong_parker_transport)
 
@@ -32,13 +32,16 @@ def checkpoint_surface_level(run) -> float:
     particle + l0/2). In a periodic channel the liquid's volume sets h_s: it moves by the liquid's compression
     only (the particles fill the grains' area in the overlap models)."""
     from taichi_mps.io.analysis import free_surface_level
+    from taichi_mps.io.output import CheckpointError, load_checkpoint
     ckpt = sorted((run.path / "checkpoints").glob("checkpoint_step*.npz"))
     if not ckpt:
         raise BedloadError(f"{run.path}: no particle output and no checkpoint: no free-surface height")
-    with np.load(ckpt[-1]) as d:
-        liquid = np.asarray(d["fluid/type"]) == 0
-        pos = np.asarray(d["fluid/pos"])[liquid, :2]
-    return float(free_surface_level(pos, float(run.config["domain"]["particle_spacing"])))
+    try:
+        arrays, _ = load_checkpoint(ckpt[-1])
+    except CheckpointError as exc:
+        raise BedloadError(str(exc)) from None
+    liquid = arrays["fluid/type"] == 0
+    return float(free_surface_level(arrays["fluid/pos"][liquid, :2], float(run.config["domain"]["particle_spacing"])))
 
 
 def liquid_acceleration_stress(run, t_from: float, t_end: float) -> float:
@@ -58,16 +61,14 @@ def liquid_acceleration_stress(run, t_from: float, t_end: float) -> float:
     return float(np.polyfit(t[sel], m[sel], 1)[0] / run.width)
 
 
-def last_output_time(run_dir: Path) -> float:
-    """The last output time of the run's grains [s]."""
-    return float(load_bed_run(run_dir).times[-1])
-
-
-def run_figures(run_dir: Path, t_from: float) -> dict:
-    """theta, q* and their halves for one run folder."""
+def run_figures(run_dir: Path, t_from: float | None = None, last: float | None = None) -> dict:
+    """theta, q* and their halves for one run folder, averaged from ``t_from`` [s] or over the run's ``last``
+    seconds."""
     run = load_bed_run(run_dir)
+    if t_from is None:
+        t_from = float(run.times[-1]) - last
     surface, source = None, "particle output"
-    if liquid_surface_levels(run) is None:   # a run without particle output: its last checkpoint's liquid
+    if not (run.path / "particles.vtu.series").is_file():   # no particle output: the last checkpoint's liquid
         surface, source = checkpoint_surface_level(run), "last checkpoint"
     m = measure(run, t_from=t_from, surface=surface)
     if "theta" not in m or "q_star" not in m:
@@ -126,8 +127,7 @@ def main(argv=None) -> int:
     ap.add_argument("--json", action="store_true")
     a = ap.parse_args(argv)
     try:
-        rows = sorted((run_figures(r, a.t_from if a.last is None else last_output_time(r) - a.last)
-                       for r in a.runs), key=lambda r: r["theta"])
+        rows = sorted((run_figures(r, a.t_from, a.last) for r in a.runs), key=lambda r: r["theta"])
     except BedloadError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

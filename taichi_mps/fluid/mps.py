@@ -23,9 +23,8 @@ Choices (documented in docs/methods.md):
     (a second test for n* < beta n0; 'asymmetry' is the cmps-hs default), ``gradient_background='smoothed'``
     (the CMPS pair sum of p - P with P a tapered Shepard smoothing of p, plus the gradient of P; README "Resolution
     of a deep column").
-  * ``turbulence`` (a ``MixingLength``, compiled only when given): the prediction adds the eddy diffusion
-    (2d/(lambda n0)) sum_j nu_t,ij (u_j - u_i) w_ij of the channel's mean-flow eddy viscosity
-    (taichi_mps/fluid/turbulence.py).
+  * ``turbulence`` (a ``MixingLength``, compiled only when given): the viscous term of the prediction takes the
+    pair viscosity nu + nu_t,ij of the channel's mean-flow eddy viscosity (taichi_mps/fluid/turbulence.py).
   * Negative pressure is clipped to 0 in the gradient (not in the stored solution).
   * Dummy particles count in n only; wall particles take part in the PPE and in the free-surface test.
   * Particle roles (not types) decide what a particle does: ``moves_freely`` (fluid, and the solid
@@ -500,9 +499,10 @@ class MPSFluid:
     # The step
     # ------------------------------------------------------------------------------------------
     @ti.func
-    def turbulent_diffusion(self, i):
-        """Eq. (3) with the pair eddy viscosity: (2d/(lambda n0)) sum_j nu_t,ij (u_j - u_i) w_ij, nu_t,ij the mean
-        of nu_t(y_i) and nu_t(y_j) (a wall neighbour: nu_t(y_i)) [m/s^2]."""
+    def turbulent_viscous_term(self, i):
+        """Eq. (3) with the pair viscosity nu + nu_t,ij: (2d/(lambda n0)) sum_j (nu + nu_t,ij) (u_j - u_i) w_ij over
+        fluid and wall neighbours, nu_t,ij the mean of nu_t(y_i) and nu_t(y_j) (a wall neighbour: nu_t(y_i))
+        [m/s^2]; the molecular and the eddy diffusion in one neighbour walk."""
         acc = self.ps.vel[i] * 0.0
         nu_i = self.turbulence.eddy_viscosity_at(self.ps.pos[i][1])
         for k in range(self.ps.neighbour_count[i]):
@@ -512,24 +512,26 @@ class MPSFluid:
                 if self.moves_freely(j):
                     nu_j = self.turbulence.eddy_viscosity_at(self.ps.pos[j][1])
                 w = weight(self.ps.pair_vector(i, j).norm(), self.re_lap)
-                acc += (0.5 * (nu_i + nu_j) * w) * (self.ps.vel[j] - self.ps.vel[i])
+                acc += ((self.nu + 0.5 * (nu_i + nu_j)) * w) * (self.ps.vel[j] - self.ps.vel[i])
         return self.lap_coeff * acc
 
     @ti.kernel
     def predict(self, dt: float):
         """Explicit part: u* = u + dt (nu lap(u) + g), r* = r + dt u* (walls move with their own velocity); with the
-        turbulence closure its eddy diffusion is added (taichi_mps/fluid/turbulence.py)."""
+        turbulence closure the viscous term takes the pair viscosity nu + nu_t,ij (taichi_mps/fluid/turbulence.py)."""
         for i in range(self.ps.n):
             if self.moves_freely(i):
-                nu = self.nu
-                if ti.static(self.variable_density):
-                    nu = self.nu * self.rho / self.density[i]   # mu_l / rho_i
-                acc = nu * self.laplacian(i, self.ps.vel) + self.gravity
+                acc = self.gravity
                 if ti.static(self.turbulent):
                     scale = 1.0
                     if ti.static(self.variable_density):
-                        scale = self.rho / self.density[i]
-                    acc += scale * self.turbulent_diffusion(i)
+                        scale = self.rho / self.density[i]   # (mu_l + rho_l nu_t) / rho_i
+                    acc += scale * self.turbulent_viscous_term(i)
+                else:
+                    nu = self.nu
+                    if ti.static(self.variable_density):
+                        nu = self.nu * self.rho / self.density[i]   # mu_l / rho_i
+                    acc = nu * self.laplacian(i, self.ps.vel) + self.gravity
                 self.vel_star[i] = self.ps.vel[i] + dt * acc
             else:
                 self.vel_star[i] = self.ps.vel[i]

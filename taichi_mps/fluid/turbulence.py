@@ -26,31 +26,33 @@ from __future__ import annotations
 import numpy as np
 import taichi as ti
 
-from ..io.bedload import depth_profiles
+from ..io.bedload import slab_areas
 
 
 @ti.data_oriented
 class MixingLength:
-    def __init__(self, *, l0: float, width: float, top: float, karman: float, max_solid_fraction: float):
+    def __init__(self, *, l0: float, width: float, top: float, karman: float, max_solid_fraction: float,
+                 diameters: np.ndarray | None = None):
         """Slabs of height ``l0`` [m] from the floor (y = 0) to ``top`` [m]; ``width`` [m] the channel length the
-        profiles are averaged over."""
+        profiles are averaged over; ``diameters`` [m] of the cylinders (their order that of ``set_bodies``)."""
         self.l0, self.width = float(l0), float(width)
         self.karman, self.max_solid_fraction = float(karman), float(max_solid_fraction)
+        self.diameters = np.zeros(0) if diameters is None else np.asarray(diameters, dtype=np.float64)
         self.num_slabs = max(2, int(np.ceil(top / l0)))
-        self.edges = self.l0 * np.arange(self.num_slabs + 1)
         self.profile = ti.field(float, self.num_slabs + 1)   # 0 at the floor, then nu_t at the slab centres [m^2/s]
         self.mixing_length = self.mixing_length_profile(np.zeros(self.num_slabs))
-        self.max_nu_t = 0.0
-        self.profile.fill(0.0)
+        self.max_nu_t = 0.0                                  # of the last set_flow [m^2/s]
 
     def mixing_length_profile(self, phi: np.ndarray) -> np.ndarray:
         """l_m at the slab edges [m]: kappa times the running integral of max(0, 1 - phi / phi_max) dz."""
         open_share = np.maximum(0.0, 1.0 - np.asarray(phi, dtype=np.float64) / self.max_solid_fraction)
         return self.karman * self.l0 * np.concatenate([[0.0], np.cumsum(open_share)])
 
-    def set_bodies(self, y: np.ndarray, d: np.ndarray):
-        """l_m from the solid fraction of cylinders at heights ``y`` with diameters ``d`` [m]."""
-        phi, _ = depth_profiles(y, d, np.zeros(len(y)), self.width, self.l0, self.num_slabs)
+    def set_bodies(self, y: np.ndarray):
+        """l_m from the solid fraction of the cylinders, centred at heights ``y`` [m]: their areas in the slabs over
+        the channel's area of a slab (taichi_mps.io.bedload.slab_areas)."""
+        _, k, area = slab_areas(y, self.diameters, self.l0, self.num_slabs)
+        phi = np.bincount(k, weights=area, minlength=self.num_slabs) / (self.width * self.l0)
         self.mixing_length = self.mixing_length_profile(phi)
 
     def mean_velocity(self, y: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
